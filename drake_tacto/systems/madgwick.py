@@ -1,0 +1,495 @@
+"""Madgwick orientation filter: numba kernels and a batched Drake system.
+
+The kernels reproduce the classic gradient-descent filter of ``ahrs.filters.Madgwick``
+(``updateIMU`` / ``updateMARG``, ahrs 0.4.0) sample for sample, compiled with numba so
+that a whole sample block of every module is filtered in one call of a few µs.
+
+Frames and conventions
+----------------------
+- Quaternions are unit, Hamilton, ordered w-x-y-z.
+- The filter estimates ``q_WC``: the orientation of the MARG chip frame C in the
+  filter's Earth frame W, i.e. ``v_W = R(q_WC) v_C``.
+- W is Madgwick's Earth frame: z up, so a level accelerometer at rest reads
+  ``+g`` on z (it measures specific force); x points along the horizontal component of
+  the magnetic field (magnetic north) and the field lies in the W x-z plane
+  (``b_W = [bx, 0, bz]``, ``bz < 0`` in the northern hemisphere); y = z × x (west).
+  Without a magnetometer the heading about z is unobservable and only drifts.
+- Units: accelerometer in m/s² (any unit works, only the direction is used),
+  gyroscope in rad/s, magnetometer in gauss (only the direction is used), time in s.
+
+Deviations from ahrs, all at degenerate inputs where ahrs returns NaN or uses a
+value unrelated to the sample:
+
+- ``updateMARG`` with a zero magnetometer reading falls back to ``updateIMU`` *with the
+  filter's default* ``Dt``; here it falls back to the IMU update with the sample's ``dt``.
+- A zero gradient with a non-zero objective (ahrs divides 0/0 and returns NaN) skips
+  the gradient correction.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from pydrake.systems.framework import (
+    BasicVector,
+    Context,
+    DiagramBuilder,
+    DiscreteValues,
+    InputPort,
+    LeafSystem,
+    OutputPort,
+)
+
+from drake_tacto.systems.blocks import MARG_CHANNELS, BlockLayout
+
+_N_CH = len(MARG_CHANNELS)  # t_s, acc(3), gyro(3), mag(3)
+
+
+# ---------------------------------------------------------------- scalar kernels
+
+
+@numba.njit(cache=True)
+def _imu_step(qw, qx, qy, qz, gx, gy, gz, ax, ay, az, dt, gain):  # noqa: ANN001
+    """One ahrs ``updateIMU`` step on scalars; returns the new (w, x, y, z)."""
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+    if gx * gx + gy * gy + gz * gz == 0.0:
+        return qw, qx, qy, qz
+    # qDot = 0.5 q ⊗ [0, gyr]                                             (eq. 12)
+    dw = 0.5 * (-qx * gx - qy * gy - qz * gz)
+    dx = 0.5 * (qw * gx + qy * gz - qz * gy)
+    dy = 0.5 * (qw * gy - qx * gz + qz * gx)
+    dz = 0.5 * (qw * gz + qx * gy - qy * gx)
+    a_norm = math.sqrt(ax * ax + ay * ay + az * az)
+    if a_norm > 0.0:
+        ax, ay, az = ax / a_norm, ay / a_norm, az / a_norm
+        f0 = 2.0 * (qx * qz - qw * qy) - ax  # objective function             (eq. 25)
+        f1 = 2.0 * (qw * qx + qy * qz) - ay
+        f2 = 2.0 * (0.5 - qx * qx - qy * qy) - az
+        if f0 * f0 + f1 * f1 + f2 * f2 > 0.0:
+            g0 = -2.0 * qy * f0 + 2.0 * qx * f1  # J^T f                       (eq. 34)
+            g1 = 2.0 * qz * f0 + 2.0 * qw * f1 - 4.0 * qx * f2
+            g2 = -2.0 * qw * f0 + 2.0 * qz * f1 - 4.0 * qy * f2
+            g3 = 2.0 * qx * f0 + 2.0 * qy * f1
+            g_norm = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2 + g3 * g3)
+            if g_norm > 0.0:
+                s = gain / g_norm  #                                           (eq. 33)
+                dw, dx, dy, dz = dw - s * g0, dx - s * g1, dy - s * g2, dz - s * g3
+    qw, qx, qy, qz = qw + dw * dt, qx + dx * dt, qy + dy * dt, qz + dz * dt  # (eq. 13)
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    return qw / n, qx / n, qy / n, qz / n
+
+
+@numba.njit(cache=True)
+def _marg_step(qw, qx, qy, qz, gx, gy, gz, ax, ay, az, mx, my, mz, dt, gain):  # noqa: ANN001
+    """One ahrs ``updateMARG`` step on scalars; returns the new (w, x, y, z)."""
+    if mx * mx + my * my + mz * mz == 0.0:
+        return _imu_step(qw, qx, qy, qz, gx, gy, gz, ax, ay, az, dt, gain)
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
+    if gx * gx + gy * gy + gz * gz == 0.0:
+        return qw, qx, qy, qz
+    dw = 0.5 * (-qx * gx - qy * gy - qz * gz)  #                               (eq. 12)
+    dx = 0.5 * (qw * gx + qy * gz - qz * gy)
+    dy = 0.5 * (qw * gy - qx * gz + qz * gx)
+    dz = 0.5 * (qw * gz + qx * gy - qy * gx)
+    a_norm = math.sqrt(ax * ax + ay * ay + az * az)
+    if a_norm > 0.0:
+        ax, ay, az = ax / a_norm, ay / a_norm, az / a_norm
+        m_norm = math.sqrt(mx * mx + my * my + mz * mz)
+        mx, my, mz = mx / m_norm, my / m_norm, mz / m_norm
+        # h = q ⊗ [0, m] ⊗ q*: the field in the Earth frame                  (eq. 45)
+        tw = -qx * mx - qy * my - qz * mz
+        tx = qw * mx + qy * mz - qz * my
+        ty = qw * my - qx * mz + qz * mx
+        tz = qw * mz + qx * my - qy * mx
+        hx = -tw * qx + tx * qw - ty * qz + tz * qy
+        hy = -tw * qy + tx * qz + ty * qw - tz * qx
+        hz = -tw * qz - tx * qy + ty * qx + tz * qw
+        bx = math.sqrt(hx * hx + hy * hy)  #                                    (eq. 46)
+        bz = hz
+        f0 = 2.0 * (qx * qz - qw * qy) - ax  # objective function              (eq. 31)
+        f1 = 2.0 * (qw * qx + qy * qz) - ay
+        f2 = 2.0 * (0.5 - qx * qx - qy * qy) - az
+        f3 = 2.0 * bx * (0.5 - qy * qy - qz * qz) + 2.0 * bz * (qx * qz - qw * qy) - mx
+        f4 = 2.0 * bx * (qx * qy - qw * qz) + 2.0 * bz * (qw * qx + qy * qz) - my
+        f5 = 2.0 * bx * (qw * qy + qx * qz) + 2.0 * bz * (0.5 - qx * qx - qy * qy) - mz
+        if f0 * f0 + f1 * f1 + f2 * f2 + f3 * f3 + f4 * f4 + f5 * f5 > 0.0:
+            # J^T f with the Jacobian of eq. 32                                (eq. 34)
+            g0 = (-2.0 * qy * f0 + 2.0 * qx * f1 - 2.0 * bz * qy * f3
+                  + (-2.0 * bx * qz + 2.0 * bz * qx) * f4 + 2.0 * bx * qy * f5)
+            g1 = (2.0 * qz * f0 + 2.0 * qw * f1 - 4.0 * qx * f2 + 2.0 * bz * qz * f3
+                  + (2.0 * bx * qy + 2.0 * bz * qw) * f4 + (2.0 * bx * qz - 4.0 * bz * qx) * f5)
+            g2 = (-2.0 * qw * f0 + 2.0 * qz * f1 - 4.0 * qy * f2
+                  + (-4.0 * bx * qy - 2.0 * bz * qw) * f3 + (2.0 * bx * qx + 2.0 * bz * qz) * f4
+                  + (2.0 * bx * qw - 4.0 * bz * qy) * f5)
+            g3 = (2.0 * qx * f0 + 2.0 * qy * f1 + (-4.0 * bx * qz + 2.0 * bz * qx) * f3
+                  + (-2.0 * bx * qw + 2.0 * bz * qy) * f4 + 2.0 * bx * qx * f5)
+            g_norm = math.sqrt(g0 * g0 + g1 * g1 + g2 * g2 + g3 * g3)
+            if g_norm > 0.0:
+                s = gain / g_norm  #                                           (eq. 33)
+                dw, dx, dy, dz = dw - s * g0, dx - s * g1, dy - s * g2, dz - s * g3
+    qw, qx, qy, qz = qw + dw * dt, qx + dx * dt, qy + dy * dt, qz + dz * dt  # (eq. 13)
+    n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    return qw / n, qx / n, qy / n, qz / n
+
+
+@numba.njit(cache=True)
+def _initial_step(ax, ay, az, mx, my, mz, use_magnetometer):  # noqa: ANN001
+    """q_WC from one static reading (see :func:`initial_quaternion`); identity if acc = 0."""
+    a_norm = math.sqrt(ax * ax + ay * ay + az * az)
+    if a_norm == 0.0:
+        return 1.0, 0.0, 0.0, 0.0
+    zx, zy, zz = ax / a_norm, ay / a_norm, az / a_norm  # z_W expressed in C
+    if use_magnetometer:
+        m_norm = math.sqrt(mx * mx + my * my + mz * mz)
+        m_up = mx * zx + my * zy + mz * zz
+        hx, hy, hz = mx - m_up * zx, my - m_up * zy, mz - m_up * zz
+        h_norm = math.sqrt(hx * hx + hy * hy + hz * hz)
+        if m_norm > 0.0 and h_norm > 1e-9 * m_norm:
+            xx, xy, xz = hx / h_norm, hy / h_norm, hz / h_norm  # x_W in C
+            yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx  # z × x
+            # Rows of R_WC are the W axes in C; Shepperd's conversion to a quaternion.
+            trace = xx + yy + zz
+            if trace > 0.0:
+                s = 2.0 * math.sqrt(trace + 1.0)
+                qw, qx, qy, qz = 0.25 * s, (zy - yz) / s, (xz - zx) / s, (yx - xy) / s
+            elif xx > yy and xx > zz:
+                s = 2.0 * math.sqrt(1.0 + xx - yy - zz)
+                qw, qx, qy, qz = (zy - yz) / s, 0.25 * s, (xy + yx) / s, (xz + zx) / s
+            elif yy > zz:
+                s = 2.0 * math.sqrt(1.0 + yy - xx - zz)
+                qw, qx, qy, qz = (xz - zx) / s, (xy + yx) / s, 0.25 * s, (yz + zy) / s
+            else:
+                s = 2.0 * math.sqrt(1.0 + zz - xx - yy)
+                qw, qx, qy, qz = (yx - xy) / s, (xz + zx) / s, (yz + zy) / s, 0.25 * s
+            if qw < 0.0:
+                qw, qx, qy, qz = -qw, -qx, -qy, -qz
+            n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            return qw / n, qx / n, qy / n, qz / n
+    # Tilt only: the shortest rotation taking the measured "up" onto z_W.
+    qw, qx, qy = 1.0 + zz, zy, -zx
+    n = math.sqrt(qw * qw + qx * qx + qy * qy)
+    if n < 1e-12:  # upside down: half a turn about x
+        return 0.0, 1.0, 0.0, 0.0
+    return qw / n, qx / n, qy / n, 0.0
+
+
+# ---------------------------------------------------------------- public kernels
+
+
+@numba.njit(cache=True)
+def madgwick_imu_update(
+    q: np.ndarray, gyr: np.ndarray, acc: np.ndarray, dt: float, gain: float
+) -> np.ndarray:
+    """ahrs ``Madgwick.updateIMU``: q (4,) w-x-y-z, gyr (3,) rad/s, acc (3,) m/s², dt s."""
+    out = np.empty(4)
+    out[0], out[1], out[2], out[3] = _imu_step(
+        q[0], q[1], q[2], q[3], gyr[0], gyr[1], gyr[2], acc[0], acc[1], acc[2], dt, gain)
+    return out
+
+
+@numba.njit(cache=True)
+def madgwick_marg_update(
+    q: np.ndarray, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray, dt: float, gain: float
+) -> np.ndarray:
+    """ahrs ``Madgwick.updateMARG``; as :func:`madgwick_imu_update` plus mag (3,) gauss."""
+    out = np.empty(4)
+    out[0], out[1], out[2], out[3] = _marg_step(
+        q[0], q[1], q[2], q[3], gyr[0], gyr[1], gyr[2], acc[0], acc[1], acc[2],
+        mag[0], mag[1], mag[2], dt, gain)
+    return out
+
+
+@numba.njit(cache=True)
+def madgwick_block_update(
+    block: np.ndarray,
+    n_modules: int,
+    max_samples: int,
+    q: np.ndarray,
+    q_prev: np.ndarray,
+    t_last: np.ndarray,
+    initialised: np.ndarray,
+    gain: float,
+    use_magnetometer: bool,
+    gyro_bias: np.ndarray,
+) -> int:
+    """Filter every valid sample of a flat MARG sample block, in place; returns samples used.
+
+    ``block`` is a :class:`BlockLayout` vector with the ``MARG_CHANNELS``. State arrays,
+    updated in place: ``q`` (n_modules, 4) q_WC; ``q_prev`` (n_modules, 4), set to q
+    before the block (or to the initial q of a module initialised in it); ``t_last``
+    (n_modules,) timestamp [s] of the last sample used; ``initialised`` (n_modules,)
+    0.0/1.0. ``gyro_bias`` (n_modules, 3) [rad/s] is subtracted from the gyroscope.
+
+    dt is the difference of consecutive timestamps (channel 0), across blocks through
+    ``t_last``. A module's first sample only initialises q (:func:`initial_quaternion`);
+    a sample whose timestamp is not after ``t_last`` is skipped, so a block seen twice is
+    filtered once.
+    """
+    if block.shape[0] != n_modules * (1 + max_samples * _N_CH):
+        raise ValueError("MARG sample block has length", block.shape[0],
+                         "expected n_modules * (1 + max_samples * 10) =",
+                         n_modules * (1 + max_samples * _N_CH))
+    if (q.shape[0] != n_modules or q.shape[1] != 4 or q_prev.shape[0] != n_modules
+            or q_prev.shape[1] != 4 or t_last.shape[0] != n_modules
+            or initialised.shape[0] != n_modules or gyro_bias.shape[0] != n_modules
+            or gyro_bias.shape[1] != 3):
+        raise ValueError("state arrays must be q, q_prev (n_modules, 4), t_last, "
+                         "initialised (n_modules,), gyro_bias (n_modules, 3)")
+    used = 0
+    for k in range(n_modules):
+        qw, qx, qy, qz = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
+        q_prev[k, 0], q_prev[k, 1], q_prev[k, 2], q_prev[k, 3] = qw, qx, qy, qz
+        c = block[k]
+        if not (c >= 0.0 and c <= max_samples and c == math.floor(c)):
+            raise ValueError("MARG sample block: module", k, "has sample count", c,
+                             "outside 0..max_samples =", max_samples)
+        base = n_modules + k * max_samples * _N_CH
+        for s in range(int(c)):
+            i = base + s * _N_CH
+            t = block[i]
+            ax, ay, az = block[i + 1], block[i + 2], block[i + 3]
+            gx = block[i + 4] - gyro_bias[k, 0]
+            gy = block[i + 5] - gyro_bias[k, 1]
+            gz = block[i + 6] - gyro_bias[k, 2]
+            mx, my, mz = block[i + 7], block[i + 8], block[i + 9]
+            if initialised[k] == 0.0:
+                qw, qx, qy, qz = _initial_step(ax, ay, az, mx, my, mz, use_magnetometer)
+                q_prev[k, 0], q_prev[k, 1], q_prev[k, 2], q_prev[k, 3] = qw, qx, qy, qz
+                initialised[k] = 1.0
+                t_last[k] = t
+                used += 1
+                continue
+            dt = t - t_last[k]
+            if not dt > 0.0:  # already consumed (or NaN timestamp)
+                continue
+            if use_magnetometer:
+                qw, qx, qy, qz = _marg_step(qw, qx, qy, qz, gx, gy, gz, ax, ay, az,
+                                            mx, my, mz, dt, gain)
+            else:
+                qw, qx, qy, qz = _imu_step(qw, qx, qy, qz, gx, gy, gz, ax, ay, az, dt, gain)
+            t_last[k] = t
+            used += 1
+        q[k, 0], q[k, 1], q[k, 2], q[k, 3] = qw, qx, qy, qz
+    return used
+
+
+@numba.njit(cache=True)
+def _delta_into(q, q_prev, out):  # noqa: ANN001
+    """out[4k:4k+4] = q_k ⊗ q_prev_k⁻¹ on flat (4 n,) arrays."""
+    for k in range(q.shape[0] // 4):
+        i = 4 * k
+        pw, px, py, pz = q[i], q[i + 1], q[i + 2], q[i + 3]
+        n2 = q_prev[i] ** 2 + q_prev[i + 1] ** 2 + q_prev[i + 2] ** 2 + q_prev[i + 3] ** 2
+        rw, rx, ry, rz = q_prev[i] / n2, -q_prev[i + 1] / n2, -q_prev[i + 2] / n2, -q_prev[i + 3] / n2
+        out[i] = pw * rw - px * rx - py * ry - pz * rz
+        out[i + 1] = pw * rx + px * rw + py * rz - pz * ry
+        out[i + 2] = pw * ry - px * rz + py * rw + pz * rx
+        out[i + 3] = pw * rz + px * ry - py * rx + pz * rw
+
+
+# ---------------------------------------------------------------- plain helpers
+
+
+def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product p ⊗ q of w-x-y-z quaternions, broadcast over leading axes."""
+    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+    pw, px, py, pz = np.moveaxis(p, -1, 0)
+    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
+    return np.stack([
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    ], axis=-1)
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Conjugate [w, -x, -y, -z] (the inverse of a unit quaternion)."""
+    return np.asarray(q, dtype=float) * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quaternion_delta(q_t: np.ndarray, q_prev: np.ndarray) -> np.ndarray:
+    """The thesis' ΔQ = q_t ⊗ q_prev⁻¹, so that ΔQ ⊗ q_prev = q_t.
+
+    For q = q_WC, ΔQ is the rotation between the two samples expressed in the Earth
+    frame W. No sign canonicalisation (ΔQ and -ΔQ are the same rotation).
+    """
+    q_prev = np.asarray(q_prev, dtype=float)
+    inv = quat_conjugate(q_prev) / np.sum(q_prev * q_prev, axis=-1, keepdims=True)
+    return quat_multiply(q_t, inv)
+
+
+def initial_quaternion(acc: np.ndarray, mag: np.ndarray | None = None) -> np.ndarray:
+    """q_WC (4,) w-x-y-z of a chip at rest from its accelerometer (and magnetometer).
+
+    Gravity fixes the tilt: ``R(q)ᵀ [0, 0, 1]`` equals the normalised acc reading [m/s²]
+    (z_W up). Without ``mag`` the heading is the one of the shortest rotation that
+    levels the chip (a pure tilt about a horizontal axis). With ``mag`` [gauss], x_W is
+    the horizontal component of the field, so the field lies in the W x-z plane with a
+    positive x component, matching Madgwick's reference ``[bx, 0, bz]``. A field parallel
+    to gravity gives the tilt-only result.
+    """
+    acc = np.asarray(acc, dtype=float)
+    if acc.shape != (3,) or not np.all(np.isfinite(acc)) or not np.any(acc != 0.0):
+        raise ValueError(f"acc must be a finite non-zero 3-vector, got {acc!r}")
+    use_mag = mag is not None
+    m = np.zeros(3) if mag is None else np.asarray(mag, dtype=float)
+    if m.shape != (3,) or not np.all(np.isfinite(m)):
+        raise ValueError(f"mag must be a finite 3-vector or None, got {mag!r}")
+    return np.array(_initial_step(acc[0], acc[1], acc[2], m[0], m[1], m[2], use_mag))
+
+
+# ---------------------------------------------------------------- Drake system
+
+
+class MadgwickFilter(LeafSystem):
+    """Madgwick orientation filter of every module of a MARG sample block.
+
+    .. pydrake_system::
+
+        name: MadgwickFilter
+        input_ports:
+        - marg_samples
+        output_ports:
+        - q_WC
+        - delta_q
+
+    - ``marg_samples``: a :class:`BlockLayout` (n_modules, max_samples, 10) block with the
+      ``MARG_CHANNELS`` t_s [s], acc [m/s²], gyro [rad/s], mag [gauss], in chip frame C.
+    - ``q_WC`` (4 n_modules): each module's orientation of C in the filter's Earth frame
+      W (z up, x magnetic north; see the module docstring), w-x-y-z; identity until the
+      module's first sample.
+    - ``delta_q`` (4 n_modules): ΔQ = q_WC(this update) ⊗ q_WC(previous update)⁻¹
+      (:func:`quaternion_delta`); identity when a module received no sample. At the
+      update that initialises a module the previous quaternion is its initial one.
+
+    Every ``update_period_s`` one periodic discrete update (one Python callback for all
+    modules) reads the block on ``marg_samples`` and filters all its valid samples with
+    :func:`madgwick_block_update`. State: q_WC (4 n), q_WC at the previous update (4 n),
+    last sample timestamp (n) [s], initialised flag (n).
+
+    Update ordering: Drake evaluates all discrete updates of one tick from the state
+    *before* that tick. If the upstream block is discrete state updated with the same
+    period (and offset 0), the filter at tick k reads the block that upstream published
+    at tick k-1: one period of latency, and each block is filtered exactly once (the
+    first tick sees upstream's initial, normally empty, block). Run the filter at the
+    upstream's period: a slower filter would miss blocks. A faster one, or a block held
+    for several ticks, is harmless: samples whose timestamps are not newer than the last
+    one used are skipped, so no sample is ever filtered twice.
+
+    Args:
+        n_modules: number of modules in the block.
+        max_samples: rows per module in the block.
+        gain: Madgwick gain β (ahrs' ``gain``), dimensionless [rad/s per unit gradient].
+        use_magnetometer: updateMARG (True) or updateIMU (False, mag ignored).
+        update_period_s: period of the discrete update [s]; the upstream block period.
+        gyro_bias_rad_s: subtracted from the gyroscope, shape (3,) or (n_modules, 3)
+            [rad/s]; None for zero.
+    """
+
+    def __init__(
+        self,
+        *,
+        n_modules: int,
+        max_samples: int,
+        gain: float = 0.1,
+        use_magnetometer: bool = False,
+        update_period_s: float,
+        gyro_bias_rad_s: np.ndarray | None = None,
+    ) -> None:
+        super().__init__()
+        if int(n_modules) < 1 or int(max_samples) < 1:
+            raise ValueError(f"n_modules ({n_modules}) and max_samples ({max_samples}) "
+                             "must be >= 1")
+        if not (math.isfinite(gain) and gain >= 0.0):
+            raise ValueError(f"gain must be finite and >= 0, got {gain}")
+        if not (math.isfinite(update_period_s) and update_period_s > 0.0):
+            raise ValueError(f"update_period_s must be > 0, got {update_period_s}")
+        n = int(n_modules)
+        self._layout = BlockLayout(n, int(max_samples), _N_CH)
+        self._gain = float(gain)
+        self._use_magnetometer = bool(use_magnetometer)
+        bias = np.zeros(3) if gyro_bias_rad_s is None else np.asarray(gyro_bias_rad_s, float)
+        if bias.shape not in ((3,), (n, 3)):
+            raise ValueError(f"gyro_bias_rad_s must have shape (3,) or ({n}, 3), "
+                             f"got {bias.shape}")
+        self._gyro_bias = np.array(np.broadcast_to(bias, (n, 3)), dtype=float, order="C")
+
+        self._marg_port = self.DeclareVectorInputPort("marg_samples", self._layout.size)
+        identity = np.tile([1.0, 0.0, 0.0, 0.0], n)
+        self._q_index = self.DeclareDiscreteState(identity)
+        self._q_prev_index = self.DeclareDiscreteState(identity)
+        self._t_last_index = self.DeclareDiscreteState(np.zeros(n))
+        self._initialised_index = self.DeclareDiscreteState(np.zeros(n))
+        self.DeclarePeriodicDiscreteUpdateEvent(update_period_s, 0.0, self._update)
+        self._q_port = self.DeclareStateOutputPort("q_WC", self._q_index)
+        self._delta_port = self.DeclareVectorOutputPort(
+            "delta_q", 4 * n, self._calc_delta_q,
+            prerequisites_of_calc={self.discrete_state_ticket(self._q_index),
+                                   self.discrete_state_ticket(self._q_prev_index)})
+
+    @staticmethod
+    def AddToBuilder(
+        builder: DiagramBuilder,
+        marg_samples_port: OutputPort,
+        *,
+        n_modules: int,
+        max_samples: int,
+        update_period_s: float,
+        gain: float = 0.1,
+        use_magnetometer: bool = False,
+        gyro_bias_rad_s: np.ndarray | None = None,
+        name: str = "madgwick_filter",
+    ) -> MadgwickFilter:
+        """Add a filter fed by ``marg_samples_port`` (its size is checked) and return it."""
+        expected = BlockLayout(n_modules, max_samples, _N_CH).size
+        if marg_samples_port.size() != expected:
+            raise ValueError(
+                f"output port '{marg_samples_port.get_name()}' of system "
+                f"'{marg_samples_port.get_system().get_name()}' has size "
+                f"{marg_samples_port.size()}, but a MARG block of {n_modules} modules x "
+                f"{max_samples} samples x {_N_CH} channels needs {expected}")
+        dut = builder.AddSystem(MadgwickFilter(
+            n_modules=n_modules, max_samples=max_samples, gain=gain,
+            use_magnetometer=use_magnetometer, update_period_s=update_period_s,
+            gyro_bias_rad_s=gyro_bias_rad_s))
+        dut.set_name(name)
+        builder.Connect(marg_samples_port, dut.get_marg_samples_input_port())
+        return dut
+
+    @property
+    def layout(self) -> BlockLayout:
+        """Layout of the expected input block."""
+        return self._layout
+
+    def get_marg_samples_input_port(self) -> InputPort:
+        """Input port "marg_samples"."""
+        return self._marg_port
+
+    def get_q_WC_output_port(self) -> OutputPort:
+        """Output port "q_WC"."""
+        return self._q_port
+
+    def get_delta_q_output_port(self) -> OutputPort:
+        """Output port "delta_q"."""
+        return self._delta_port
+
+    def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
+        # discrete_state arrives pre-initialised with the current state values.
+        n, m = self._layout.n_modules, self._layout.max_samples
+        madgwick_block_update(
+            self._marg_port.Eval(context), n, m,
+            discrete_state.get_mutable_value(self._q_index).reshape(n, 4),
+            discrete_state.get_mutable_value(self._q_prev_index).reshape(n, 4),
+            discrete_state.get_mutable_value(self._t_last_index),
+            discrete_state.get_mutable_value(self._initialised_index),
+            self._gain, self._use_magnetometer, self._gyro_bias)
+
+    def _calc_delta_q(self, context: Context, output: BasicVector) -> None:
+        _delta_into(context.get_discrete_state(self._q_index).value(),
+                    context.get_discrete_state(self._q_prev_index).value(),
+                    output.get_mutable_value())
