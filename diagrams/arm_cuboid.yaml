@@ -1,0 +1,31 @@
+# Thesis chapter 3 scene: OpenMANIPULATOR-X on a table with a tactile module on each jaw,
+# hovering above the 3D-printed cuboid. World frame: x north, y west, z up (table top z = 0).
+name: arm_cuboid
+time_step_s: 0.001
+contact_model: hydroelastic_with_fallback
+directives:
+- add_model: {name: table, file: package://drake_tacto/sdf/table.sdf}
+- add_weld: {parent: world, child: table::top}
+- add_model: {name: arm, file: package://drake_tacto/sdf/open_manipulator_x.sdf}
+- add_weld: {parent: table::top, child: arm::link1}
+- add_model: {name: module_left, file: package://drake_tacto/sdf/tactile_module.sdf}
+- add_weld:
+    parent: arm::gripper_left
+    child: module_left::mount
+    X_PC: {translation: [0.030, 0.0, 0.0], rotation: !Rpy {deg: [90.0, 0.0, 0.0]}}
+- add_model: {name: module_right, file: package://drake_tacto/sdf/tactile_module.sdf}
+- add_weld:
+    parent: arm::gripper_right
+    child: module_right::mount
+    X_PC: {translation: [0.030, 0.0, 0.0], rotation: !Rpy {deg: [-90.0, 0.0, 0.0]}}
+- add_model:
+    name: cuboid
+    file: package://drake_tacto/sdf/cuboid.sdf
+    default_free_body_pose: {body: {translation: [0.20, 0.0, 0.030]}}
+modules: [module_left, module_right]
+object_model: cuboid
+arm:
+  model: arm
+  home_q_rad: [0.0, -0.6, 0.3, 1.87]
+  jaw_force_limit_N: 5.0
+duration_s: 2.0

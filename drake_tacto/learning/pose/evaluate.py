@@ -1,0 +1,500 @@
+"""Rolling-basis cross-validation, the window sweep, and the train/evaluate entry points.
+
+Protocol (thesis chapter 2): runs are aligned, concatenated in time order (file-name order,
+or ``meta_json``'s run index with ``run_order="meta"``) and cut into windows. scikit-learn's
+``TimeSeriesSplit(n_splits=4)`` on the concatenated labels gives the folds: fold k trains
+on the first k+1 blocks and validates on block k+2. Training windows that share a sample
+row with a validation window (the last few before the boundary, in the same run) are
+purged, and :func:`assert_no_leakage` checks every fold. The standardizer is fitted on the
+training rows of each fold. Each fold is trained ``iterations`` times with seeds
+``seed + 1000 * fold + iteration`` (deterministic ridge/linear models are fitted once per
+fold). Scores are scikit-learn's MAE [rad], MSE [rad²], R² and explained variance,
+reported as mean ± std (population std, ddof=0) over folds x iterations.
+
+Outputs of :func:`run_window_sweep` in ``out_dir``: ``config.json``, ``alignment.csv``,
+``cv_results.csv`` (one row per fit), ``loss_history.csv``, ``window_sweep.{md,csv}``,
+``model_comparison.{md,csv}``, ``metrics_vs_window.png``, ``loss_curves.png``,
+``predictions_w{W}.png``, and ``models/{kind}_w{W}.safetensors`` (+ ``.json``): the
+last fold's first-iteration model of each compared kind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sklearn
+import torch
+from sklearn.metrics import (
+    explained_variance_score,
+    mean_absolute_error,
+    mean_squared_error,
+    r2_score,
+)
+from sklearn.model_selection import TimeSeriesSplit
+from tqdm.auto import tqdm
+
+from drake_tacto.learning.pose import report
+from drake_tacto.learning.pose.align import AlignedRun, AlignmentConfig, align_files
+from drake_tacto.learning.pose.dataset import list_runs
+from drake_tacto.learning.pose.models import (
+    LINEAR_KINDS,
+    ModelCost,
+    ModelSpec,
+    TrainConfig,
+    TrainHistory,
+    YawModel,
+    fit_model,
+    load_model,
+    model_cost,
+    resolve_device,
+    save_model,
+)
+from drake_tacto.learning.pose.windows import WindowSet, make_windows
+
+METRICS = ("mae", "mse", "r2", "ev")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation protocol; the defaults are the thesis' (the ``full`` profile).
+
+    Attributes:
+        windows: window sizes [rows] of the sweep (thesis 5..60 step 5).
+        n_splits: TimeSeriesSplit folds (thesis 4).
+        iterations: trainings per fold with different seeds (thesis 6).
+        sweep_models: model kinds swept over ``windows`` (thesis: the LSTM).
+        compare_models: kinds compared at ``compare_window`` (regression comparison table).
+        compare_window: window [rows] of the comparison table (thesis best: 40).
+        train: optimiser settings (thesis: 400 epochs, batch 128, lr 0.00025).
+        lstm_recurrent, lstm_dense: thesis LSTM sizes (512, 256) and (128, 64, 32).
+        gru_recurrent, gru_dense: compact GRU sizes (64,) and (32,).
+        ridge_alpha: ridge L2 penalty on standardised inputs.
+        label_stride: keep every k-th label (1: all) to subsample for quick runs.
+        max_runs: use only the first runs in time order (None: all).
+        run_order: ``"name"`` (file name) or ``"meta"`` (meta run_index, object name, file).
+        alignment: alignment settings.
+        latency_repeats: timeit repeats for the latency column (0: skip timing).
+    """
+
+    windows: tuple[int, ...] = tuple(range(5, 61, 5))
+    n_splits: int = 4
+    iterations: int = 6
+    sweep_models: tuple[str, ...] = ("lstm",)
+    compare_models: tuple[str, ...] = ("lstm", "gru", "ridge", "linear")
+    compare_window: int = 40
+    train: TrainConfig = field(default_factory=TrainConfig)
+    lstm_recurrent: tuple[int, ...] = (512, 256)
+    lstm_dense: tuple[int, ...] = (128, 64, 32)
+    gru_recurrent: tuple[int, ...] = (64,)
+    gru_dense: tuple[int, ...] = (32,)
+    ridge_alpha: float = 1.0
+    label_stride: int = 1
+    max_runs: int | None = None
+    run_order: str = "name"
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    latency_repeats: int = 5
+
+    def spec(self, kind: str, n_features: int, window: int) -> ModelSpec:
+        """The architecture of ``kind`` under this configuration."""
+        sizes = {
+            "lstm": (self.lstm_recurrent, self.lstm_dense),
+            "gru": (self.gru_recurrent, self.gru_dense),
+        }.get(kind, ((), ()))
+        return ModelSpec(kind, n_features, window, *sizes, ridge_alpha=self.ridge_alpha)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EvalConfig:
+        """Inverse of :meth:`to_dict`; missing keys take their defaults."""
+        data = dict(data)
+        nested = {"train": TrainConfig, "alignment": AlignmentConfig}
+        for key, value in data.items():
+            if key in nested:
+                data[key] = nested[key](**value)
+            elif isinstance(value, list):
+                data[key] = tuple(value)
+        return cls(**data)
+
+    @classmethod
+    def profile(cls, name: str) -> EvalConfig:
+        """``"full"`` (the thesis protocol) or ``"quick"`` (minutes on two CPU cores)."""
+        if name not in PROFILES:
+            raise ValueError(f"unknown profile {name!r}, expected one of {sorted(PROFILES)}")
+        return PROFILES[name]
+
+
+PROFILES: dict[str, EvalConfig] = {
+    "full": EvalConfig(),
+    "quick": EvalConfig(
+        windows=(5, 20, 40),
+        iterations=1,
+        train=TrainConfig(epochs=4),
+        lstm_recurrent=(32, 16),
+        lstm_dense=(16, 8, 4),
+        gru_recurrent=(16,),
+        gru_dense=(8,),
+        label_stride=3,
+        latency_repeats=3,
+    ),
+}
+
+
+# --------------------------------------------------------------------------- data
+
+
+def load_runs(dataset_dir: str | os.PathLike[str], config: EvalConfig | None = None) -> list[AlignedRun]:
+    """Read, align and order the runs of a dataset directory as ``config`` says."""
+    config = config or EvalConfig()
+    runs = align_files(list_runs(dataset_dir), config.alignment)
+    if config.run_order == "meta":
+        runs.sort(
+            key=lambda r: (
+                r.meta.get("run_index", float("inf")),
+                str((r.meta.get("object") or {}).get("name", "")),
+                r.name,
+            )
+        )
+    elif config.run_order != "name":
+        raise ValueError(f"run_order must be 'name' or 'meta', got {config.run_order!r}")
+    return runs[: config.max_runs] if config.max_runs else runs
+
+
+def windows_for(runs: Sequence[AlignedRun], window: int, config: EvalConfig) -> WindowSet:
+    """The windows of ``runs`` with the configured label subsampling."""
+    windows = make_windows(runs, window)
+    if config.label_stride > 1:
+        windows = windows.select(np.arange(0, len(windows), config.label_stride))
+    return windows
+
+
+# --------------------------------------------------------------------------- folds
+
+
+@dataclass(frozen=True)
+class Fold:
+    """Window indices of one rolling fold; ``n_purged`` training windows were removed
+    because they shared sample rows with the validation windows."""
+
+    index: int
+    train: np.ndarray
+    val: np.ndarray
+    n_purged: int
+
+
+def assert_no_leakage(windows: WindowSet, train: np.ndarray, val: np.ndarray) -> None:
+    """Raise AssertionError unless every training window precedes every validation window
+    and no sample row is read by both."""
+    if len(train) and len(val) and train.max() >= val.min():
+        raise AssertionError(f"training window {train.max()} is not before validation {val.min()}")
+    shared = np.intersect1d(windows.covered_rows(train), windows.covered_rows(val))
+    if len(shared):
+        raise AssertionError(f"{len(shared)} sample rows shared by training and validation")
+
+
+def rolling_folds(windows: WindowSet, n_splits: int = 4) -> list[Fold]:
+    """TimeSeriesSplit folds over the time-ordered windows, purged of shared rows."""
+    if len(windows) <= n_splits:
+        raise ValueError(f"{len(windows)} windows are too few for {n_splits} rolling folds")
+    folds = []
+    splits = TimeSeriesSplit(n_splits=n_splits).split(np.arange(len(windows)))
+    for k, (train, val) in enumerate(splits):
+        val_rows = np.zeros(len(windows.samples) + 1, dtype=np.int64)
+        val_rows[windows.covered_rows(val) + 1] = 1
+        read = np.cumsum(val_rows)  # read[r] = validation rows before row r
+        start, end = windows.start_row[train], windows.end_row[train]
+        kept = train[read[end + 1] - read[start] == 0]
+        if not len(kept):
+            raise ValueError(f"fold {k}: no training window left after purging; use a smaller window")
+        assert_no_leakage(windows, kept, val)
+        folds.append(Fold(k, kept, val, len(train) - len(kept)))
+    return folds
+
+
+def regression_metrics(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
+    """scikit-learn MAE [rad], MSE [rad²], R² and explained variance."""
+    return {
+        "mae": float(mean_absolute_error(y_true, y_pred)),
+        "mse": float(mean_squared_error(y_true, y_pred)),
+        "r2": float(r2_score(y_true, y_pred)),
+        "ev": float(explained_variance_score(y_true, y_pred)),
+    }
+
+
+# --------------------------------------------------------------------------- cross-validation
+
+
+@dataclass
+class FitResult:
+    """One trained model of the cross-validation and its validation scores."""
+
+    kind: str
+    window: int
+    fold: int
+    iteration: int
+    seed: int
+    metrics: dict[str, float]
+    n_train: int
+    n_val: int
+    n_purged: int
+    history: TrainHistory
+    val_index: np.ndarray
+    y_pred: np.ndarray
+
+
+@dataclass
+class CVResult:
+    """All fits of one (kind, window); ``final_model`` is the last fold's iteration 0."""
+
+    fits: list[FitResult]
+    final_model: YawModel | None
+
+
+def cross_validate(
+    windows: WindowSet,
+    spec: ModelSpec,
+    config: EvalConfig,
+    *,
+    device: str = "auto",
+    seed: int = 0,
+    progress: bool = True,
+) -> CVResult:
+    """Train and score ``spec`` on every rolling fold, ``config.iterations`` times each."""
+    folds = rolling_folds(windows, config.n_splits)
+    iterations = 1 if spec.kind in LINEAR_KINDS else config.iterations
+    fits: list[FitResult] = []
+    final: YawModel | None = None
+    bar = tqdm(
+        total=len(folds) * iterations,
+        desc=f"{spec.kind} w={spec.window} folds",
+        disable=not progress,
+    )
+    for fold in folds:
+        train, val = windows.select(fold.train), windows.select(fold.val)
+        for it in range(iterations):
+            fit_seed = seed + 1000 * fold.index + it
+            model, history = fit_model(
+                spec, train, val, config=config.train, device=device, seed=fit_seed, progress=progress
+            )
+            y_pred = model.predict(val.gather())
+            fits.append(
+                FitResult(
+                    spec.kind, spec.window, fold.index, it, fit_seed,
+                    regression_metrics(val.y, y_pred), len(fold.train), len(fold.val),
+                    fold.n_purged, history, fold.val, y_pred,
+                )
+            )  # fmt: skip
+            if fold is folds[-1] and it == 0:
+                final = model
+            bar.set_postfix(mae=f"{fits[-1].metrics['mae']:.4f}")
+            bar.update()
+    bar.close()
+    return CVResult(fits, final)
+
+
+# --------------------------------------------------------------------------- sweep
+
+
+@dataclass
+class SweepResult:
+    """What :func:`run_window_sweep` produced: every fit, the summary rows and the files."""
+
+    out_dir: Path
+    fits: list[FitResult]
+    window_rows: list[dict[str, Any]]
+    comparison_rows: list[dict[str, Any]]
+    files: list[Path]
+
+
+def _provenance(dataset_dir: Path, runs: Sequence[AlignedRun], **extra: Any) -> dict[str, Any]:
+    return {
+        "dataset_dir": str(dataset_dir),
+        "runs": [r.name for r in runs],
+        "versions": {
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "torch": torch.__version__,
+            "sklearn": sklearn.__version__,
+        },
+        **extra,
+    }
+
+
+def run_window_sweep(
+    dataset_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    profile: str = "quick",
+    device: str = "auto",
+    seed: int = 0,
+    *,
+    config: EvalConfig | None = None,
+    progress: bool = True,
+) -> SweepResult:
+    """Cross-validate the sweep models over the window sizes and the compared models at
+    the comparison window; write tables, plots, models and ``config.json`` to ``out_dir``.
+
+    ``config`` overrides the named ``profile``.
+    """
+    dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
+    config = config or EvalConfig.profile(profile)
+    torch_device = resolve_device(device)
+    runs = load_runs(dataset_dir, config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta = _provenance(dataset_dir, runs, profile=profile, device=str(torch_device), seed=seed)
+    files = [report.write_json(out_dir / "config.json", {**meta, "config": config.to_dict()})]
+    files.append(report.write_alignment_csv(out_dir / "alignment.csv", runs))
+
+    plan: dict[int, list[str]] = {w: list(config.sweep_models) for w in config.windows}
+    compare = plan.setdefault(config.compare_window, [])
+    compare += [k for k in config.compare_models if k not in compare]
+    fits: list[FitResult] = []
+    costs: dict[str, ModelCost] = {}
+    for window in sorted(plan):
+        windows = windows_for(runs, window, config)
+        for kind in plan[window]:
+            spec = config.spec(kind, windows.n_features, window)
+            result = cross_validate(
+                windows, spec, config, device=device, seed=seed, progress=progress
+            )
+            fits += result.fits
+            if window == config.compare_window and kind in config.compare_models:
+                assert result.final_model is not None
+                costs[kind] = model_cost(result.final_model, latency_repeats=config.latency_repeats)
+                path = out_dir / "models" / f"{kind}_w{window}.safetensors"
+                path.parent.mkdir(exist_ok=True)
+                extra = {**meta, "fold": config.n_splits - 1, "metrics": result.fits[-1].metrics}
+                files.append(save_model(path, result.final_model, extra=extra))
+        if window == config.compare_window:
+            files.append(
+                report.plot_predictions(
+                    out_dir / f"predictions_w{window}.png", windows,
+                    [f for f in fits if f.window == window and f.fold == config.n_splits - 1],
+                )
+            )  # fmt: skip
+
+    window_rows = report.summarize(f for f in fits if f.kind in config.sweep_models and f.window in config.windows)
+    comparison_rows = report.summarize(
+        f for f in fits if f.window == config.compare_window and f.kind in config.compare_models
+    )
+    for row in comparison_rows:
+        cost = costs[row["model"]]
+        row |= {"n_params": cost.n_params, "flops": cost.flops, "latency_ms": 1e3 * cost.latency_s}
+    files += report.write_window_tables(out_dir / "window_sweep", window_rows)
+    files += report.write_comparison_tables(out_dir / "model_comparison", comparison_rows, config.compare_window)
+    files.append(report.write_fits_csv(out_dir / "cv_results.csv", fits))
+    files.append(report.write_history_csv(out_dir / "loss_history.csv", fits))
+    files.append(report.plot_metrics_vs_window(out_dir / "metrics_vs_window.png", window_rows))
+    sweep_fits = [f for f in fits if f.kind == config.sweep_models[0]] if config.sweep_models else []
+    files.append(report.plot_loss_curves(out_dir / "loss_curves.png", sweep_fits or fits))
+    return SweepResult(out_dir, fits, window_rows, comparison_rows, files)
+
+
+# --------------------------------------------------------------------------- train / evaluate
+
+
+@dataclass
+class TrainReport:
+    """A trained and saved model with its validation scores."""
+
+    model_path: Path
+    metrics: dict[str, float]
+    history: TrainHistory
+    n_train: int
+    n_val: int
+
+
+def train_model(
+    dataset_dir: str | os.PathLike[str],
+    model_path: str | os.PathLike[str],
+    *,
+    kind: str = "lstm",
+    window: int = 40,
+    profile: str = "quick",
+    device: str = "auto",
+    seed: int = 0,
+    config: EvalConfig | None = None,
+    progress: bool = True,
+) -> TrainReport:
+    """Train one model on every block but the last of the rolling split, select its best
+    epoch on the last block, and save it to ``model_path`` (``.safetensors`` + ``.json``).
+
+    Sizes and optimiser settings come from ``config`` (default: the named ``profile``).
+    """
+    config = config or EvalConfig.profile(profile)
+    runs = load_runs(dataset_dir, config)
+    windows = windows_for(runs, window, config)
+    fold = rolling_folds(windows, config.n_splits)[-1]
+    train, val = windows.select(fold.train), windows.select(fold.val)
+    spec = config.spec(kind, windows.n_features, window)
+    model, history = fit_model(
+        spec, train, val, config=config.train, device=device, seed=seed, progress=progress
+    )
+    metrics = regression_metrics(val.y, model.predict(val.gather()))
+    extra = _provenance(
+        Path(dataset_dir), runs, profile=profile, seed=seed, metrics=metrics,
+        best_epoch=history.best_epoch, config=config.to_dict(),
+    )  # fmt: skip
+    path = save_model(model_path, model.to("cpu"), extra=extra)
+    return TrainReport(path, metrics, history, len(train), len(val))
+
+
+@dataclass
+class EvaluationResult:
+    """Scores of a saved model on a dataset: overall and per run."""
+
+    metrics: dict[str, float]
+    per_run: dict[str, dict[str, float]]
+    n_labels: int
+    files: list[Path] = field(default_factory=list)
+
+
+def evaluate_model(
+    model_path: str | os.PathLike[str],
+    dataset_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str] | None = None,
+    *,
+    config: EvalConfig | None = None,
+) -> EvaluationResult:
+    """Score a saved model on every label of a dataset (alignment and run order from
+    ``config``). With ``out_dir``: ``metrics.json``, ``predictions.csv``, ``predictions.png``."""
+    model = load_model(model_path)
+    config = config or EvalConfig()
+    runs = load_runs(dataset_dir, dataclasses.replace(config, max_runs=None))
+    windows = make_windows(runs, model.spec.window)
+    if model.feature_names and windows.feature_names != model.feature_names:
+        raise ValueError(
+            f"{model_path} was trained on features {model.feature_names}, the dataset "
+            f"{dataset_dir} has {windows.feature_names}"
+        )
+    y_pred = model.predict(windows.gather())
+    per_run = {
+        name: regression_metrics(windows.y[windows.run_id == k], y_pred[windows.run_id == k])
+        for k, name in enumerate(windows.run_names)
+        if (windows.run_id == k).sum() > 1
+    }
+    result = EvaluationResult(regression_metrics(windows.y, y_pred), per_run, len(windows))
+    if out_dir is not None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        summary = {"model": str(model_path), "metrics": result.metrics, "per_run": per_run}
+        result.files = [
+            report.write_json(out_dir / "metrics.json", summary),
+            report.write_predictions_csv(out_dir / "predictions.csv", windows, y_pred),
+            report.plot_prediction_trace(out_dir / "predictions.png", windows, {model.spec.kind: y_pred}),
+        ]
+    return result
+
+
+def read_config(path: str | os.PathLike[str]) -> EvalConfig:
+    """The :class:`EvalConfig` stored in a sweep's ``config.json``."""
+    return EvalConfig.from_dict(json.loads(Path(path).read_text())["config"])

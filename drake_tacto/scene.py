@@ -1,0 +1,172 @@
+"""Scenes as data: the typed schema of diagrams/*.yaml and its strict loader.
+
+A scene file holds Drake model directives (what is in the plant and where) plus the
+settings of the systems that the builder wires around the plant: tactile modules, the
+Madgwick filters, the arm or underactuated-gripper controllers, an optional "operator" that
+turns a held object, and default input profiles for ``drake-tacto simulate``.
+
+Loading is strict (pydrake's ``yaml_load_typed``): an unknown key, a missing required key
+or a wrong type is an error that names the file and the key.
+"""
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Optional
+from pathlib import Path
+
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.multibody.parsing import ModelDirective
+
+from drake_tacto.systems.tactile import TactileConfig
+
+
+@dataclass
+class ArmConfig:
+    """OpenMANIPULATOR-X joint-position control through the plant's built-in PD."""
+
+    model: str = "arm"
+    """Model instance name of the arm (with its jaws) in the directives."""
+    home_q_rad: list[float] = field(default_factory=lambda: [0.0, -0.6, 0.3, 1.87])
+    """Home joint positions j1..j4 [rad]; the default commanded position."""
+    jaw_force_limit_N: float = 5.0
+    """Gripping force limit of each jaw [N] (the PD effort limit of the jaw actuators)."""
+    home_gripper_m: float = 0.019
+    """Default jaw opening command [m] (−0.010 closed … 0.019 open)."""
+
+
+@dataclass
+class UnderactuatedGripperConfig:
+    """Tendon-driven underactuated two-finger gripper (thesis chapter 2)."""
+
+    model: str = "gripper"
+    """Model instance name of the gripper in the directives."""
+    r_proximal_m: float = 0.010
+    """Tendon moment arm at the proximal joints [m]."""
+    r_distal_m: float = 0.006
+    """Tendon moment arm at the distal joints [m]."""
+    tension_limit_N: float = 40.0
+    """Maximum tendon tension [N]; commands are clipped to [0, limit]."""
+
+
+@dataclass
+class OperatorConfig:
+    """An external "operator" hand that turns a held object about the vertical axis.
+
+    A light body on a vertical revolute joint above the object's default position follows
+    the commanded yaw with a PD actuator, and is coupled to the object by a torsional linear
+    bushing (a human grip: stiff in yaw, loose in translation).
+    """
+
+    body: str = "body"
+    """Body of the object to turn."""
+    model: str = "object"
+    """Model instance of that body."""
+    torsion_stiffness_Nm_rad: float = 0.3
+    """Yaw stiffness of the grip [N·m/rad]."""
+    torsion_damping_Nms_rad: float = 0.004
+    """Yaw damping of the grip [N·m·s/rad]."""
+    force_stiffness_N_m: float = 30.0
+    """Translational stiffness of the grip [N/m] (loose: the gripper holds the object)."""
+    force_damping_Ns_m: float = 0.3
+    """Translational damping of the grip [N·s/m]."""
+
+
+@dataclass
+class MadgwickConfig:
+    """Madgwick orientation filters, one per module, fed by the MARG streams."""
+
+    gain: float = 0.1
+    """Filter gain β (the real device's ROS pipeline used 0.1)."""
+    use_magnetometer: bool = False
+    """MARG variant when true, IMU (gyroscope + accelerometer) otherwise."""
+
+
+@dataclass
+class InputProfile:
+    """A piecewise-linear signal for one exported input port (used by ``simulate``)."""
+
+    port: str
+    t_s: list[float]
+    values: list[list[float]]
+
+
+@dataclass
+class Scenario:
+    """One scene: plant contents plus the systems around it."""
+
+    name: str
+    directives: list[ModelDirective]
+    modules: list[str] = field(default_factory=list)
+    """Model instance names of the tactile modules (each a models/sdf/tactile_module.sdf)."""
+    time_step_s: float = 0.001
+    """Discrete plant step [s]; the physics tick that the sensors sample."""
+    contact_model: str = "hydroelastic_with_fallback"
+    """Drake contact model: point, hydroelastic, hydroelastic_with_fallback."""
+    object_model: str = ""
+    """Model instance whose free-body pose is exported as ``object.state`` ('' for none)."""
+    arm: Optional[ArmConfig] = None
+    underactuated_gripper: Optional[UnderactuatedGripperConfig] = None
+    operator: Optional[OperatorConfig] = None
+    tactile: TactileConfig = field(default_factory=TactileConfig)
+    madgwick: MadgwickConfig = field(default_factory=MadgwickConfig)
+    duration_s: float = 2.0
+    """Default duration of ``drake-tacto simulate`` [s]."""
+    profiles: list[InputProfile] = field(default_factory=list)
+
+
+class SceneError(ValueError):
+    """A scene file that cannot be loaded or built; the message names the file and key."""
+
+
+def load_scenario(path: "str | Path") -> Scenario:
+    """Load and validate a scene file strictly."""
+    path = Path(path)
+    if not path.is_file():
+        raise SceneError(f"{path}: scene file not found")
+    try:
+        scenario = yaml_load_typed(schema=Scenario, filename=str(path),
+                                   defaults=_empty_scenario())
+    except RuntimeError as err:
+        raise SceneError(f"{path}: {err}") from None
+    _validate(scenario, path)
+    return scenario
+
+
+def _empty_scenario() -> Scenario:
+    return Scenario(name="", directives=[])
+
+
+def _validate(s: Scenario, path: Path) -> None:
+    if not s.name:
+        raise SceneError(f"{path}: key 'name' is required")
+    if not s.directives:
+        raise SceneError(f"{path}: key 'directives' is required and must not be empty")
+    if s.time_step_s <= 0:
+        raise SceneError(f"{path}: key 'time_step_s' must be positive, got {s.time_step_s}")
+    if s.contact_model not in _CONTACT_MODELS:
+        raise SceneError(f"{path}: key 'contact_model' must be one of "
+                         f"{sorted(_CONTACT_MODELS)}, got {s.contact_model!r}")
+    for i, p in enumerate(s.profiles):
+        if len(p.t_s) != len(p.values) or not p.t_s:
+            raise SceneError(f"{path}: profiles[{i}] ({p.port}): t_s and values need the "
+                             f"same, non-zero length")
+        if any(b <= a for a, b in zip(p.t_s, p.t_s[1:], strict=False)):
+            raise SceneError(f"{path}: profiles[{i}] ({p.port}): t_s must increase")
+    added = {d.add_model.name for d in s.directives if d.add_model}
+    for key, names in (("modules", s.modules),
+                       ("object_model", [s.object_model] if s.object_model else []),
+                       ("arm.model", [s.arm.model] if s.arm else []),
+                       ("underactuated_gripper.model",
+                        [s.underactuated_gripper.model] if s.underactuated_gripper else [])):
+        for name in names:
+            if name not in added:
+                raise SceneError(f"{path}: key '{key}' names model {name!r}, which the "
+                                 f"directives do not add (they add {sorted(added)})")
+
+
+_CONTACT_MODELS = {"point", "hydroelastic", "hydroelastic_with_fallback"}
+
+
+def replace(scenario: Scenario, **changes: object) -> Scenario:
+    """A copy of ``scenario`` with fields replaced (the original is left untouched)."""
+    return dataclasses.replace(scenario, **changes)

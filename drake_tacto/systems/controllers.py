@@ -1,0 +1,135 @@
+"""Controllers of the scenes, all C++ systems in the inner loop.
+
+- Arm joint-position control: the plant's built-in PD (``drake:controller_gains``, implicit in
+  SAP) with the XM430's stall torque as effort limit; the jaws use the same PD with the
+  gripping force as effort limit, so "close" is a position target past contact that
+  saturates at the force limit.
+- The underactuated gripper: one tendon per finger; tension (clipped to its limit) maps to
+  proximal and distal joint torques through the tendon's moment arms.
+- The operator: a hand that turns a held object in yaw through a torsional bushing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import (
+    FixedOffsetFrame,
+    JointActuator,
+    JointActuatorIndex,
+    LinearBushingRollPitchYaw,
+    ModelInstanceIndex,
+    PdControllerGains,
+    RevoluteJoint,
+    SpatialInertia,
+    UnitInertia,
+)
+from pydrake.systems.framework import DiagramBuilder, InputPort, OutputPort
+from pydrake.systems.primitives import MatrixGain, Multiplexer, Saturation
+
+from drake_tacto.scene import OperatorConfig, UnderactuatedGripperConfig
+
+ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4")
+JAW_JOINTS = ("gripper_left_joint", "gripper_right_joint")
+
+
+def _actuators(plant: MultibodyPlant, instance: ModelInstanceIndex) -> list[JointActuator]:
+    """The instance's actuators in actuator (input-port) order (works before Finalize())."""
+    actuators = [plant.get_joint_actuator(JointActuatorIndex(i))
+                 for i in range(plant.num_actuators())]
+    return [a for a in actuators if a.model_instance() == instance]
+
+
+def actuated_joint_names(plant: MultibodyPlant, instance: ModelInstanceIndex) -> list[str]:
+    """Joint names of the instance's actuators, in actuator (input-port) order."""
+    return [a.joint().name() for a in _actuators(plant, instance)]
+
+
+def set_jaw_force_limit(plant: MultibodyPlant, instance: ModelInstanceIndex,
+                        force_N: float) -> None:
+    """Set the jaws' effort limit (the gripping force limit) [N], before Finalize()."""
+    for actuator in _actuators(plant, instance):
+        if actuator.joint().name() in JAW_JOINTS:
+            actuator.set_effort_limit(float(force_N))
+
+
+def add_arm_position_control(builder: DiagramBuilder, plant: MultibodyPlant,
+                             instance: ModelInstanceIndex,
+                             ) -> tuple[InputPort, InputPort, OutputPort, OutputPort]:
+    """Commanded positions → the plant's desired-state port of the arm instance.
+
+    Returns (arm q_cmd input [4, rad], gripper q_cmd input [1, m: both jaws mirror it],
+    arm joint efforts output [4, N·m], jaw forces output [2, N]).
+    """
+    names = actuated_joint_names(plant, instance)
+    sources = list(ARM_JOINTS) + ["gripper"]
+    n = len(names)
+    gain = np.zeros((2 * n, 5))
+    for row, name in enumerate(names):
+        col = 4 if name in JAW_JOINTS else sources.index(name)
+        gain[row, col] = 1.0  # desired velocities stay zero: the PD damps motion
+    mux = builder.AddNamedSystem("arm.command_mux", Multiplexer([4, 1]))
+    to_state = builder.AddNamedSystem("arm.desired_state", MatrixGain(gain))
+    builder.Connect(mux.get_output_port(), to_state.get_input_port())
+    builder.Connect(to_state.get_output_port(), plant.get_desired_state_input_port(instance))
+    efforts = np.zeros((4, n))
+    forces = np.zeros((2, n))
+    for col, name in enumerate(names):
+        if name in ARM_JOINTS:
+            efforts[ARM_JOINTS.index(name), col] = 1.0
+        elif name in JAW_JOINTS:
+            forces[JAW_JOINTS.index(name), col] = 1.0
+    eff = builder.AddNamedSystem("arm.efforts", MatrixGain(efforts))
+    jaw = builder.AddNamedSystem("gripper.forces", MatrixGain(forces))
+    for s in (eff, jaw):
+        builder.Connect(plant.get_net_actuation_output_port(instance), s.get_input_port())
+    return mux.get_input_port(0), mux.get_input_port(1), eff.get_output_port(), jaw.get_output_port()
+
+
+def add_tendon_drive(builder: DiagramBuilder, plant: MultibodyPlant,
+                     instance: ModelInstanceIndex, config: UnderactuatedGripperConfig,
+                     ) -> InputPort:
+    """Tendon tensions [N] (left, right finger) → joint torques of the underactuated gripper."""
+    names = actuated_joint_names(plant, instance)
+    gain = np.zeros((len(names), 2))
+    for row, name in enumerate(names):
+        finger = 0 if name.startswith("left") else 1
+        gain[row, finger] = config.r_distal_m if "distal" in name else config.r_proximal_m
+    clip = builder.AddNamedSystem(
+        "gripper.tension_limit", Saturation(np.zeros(2), np.full(2, config.tension_limit_N)))
+    drive = builder.AddNamedSystem("gripper.tendons", MatrixGain(gain))
+    builder.Connect(clip.get_output_port(), drive.get_input_port())
+    builder.Connect(drive.get_output_port(), plant.get_actuation_input_port(instance))
+    return clip.get_input_port()
+
+
+def add_operator_hand(plant: MultibodyPlant, object_instance: ModelInstanceIndex,
+                      config: OperatorConfig) -> ModelInstanceIndex:
+    """Add the operator's hand and its grip on the object (before Finalize()).
+
+    The hand turns about the object's default axis z (a revolute joint ``operator::yaw``
+    whose PD actuator follows the commanded yaw [rad]); the grip is a linear bushing, stiff
+    in yaw and loose in translation, so the gripper, not the operator, holds the object.
+    """
+    body = plant.GetBodyByName(config.body, object_instance)
+    X_WO = plant.GetDefaultFreeBodyPose(body)
+    hand_instance = plant.AddModelInstance("operator")
+    hand = plant.AddRigidBody("hand", hand_instance, SpatialInertia(
+        0.02, np.zeros(3), UnitInertia.SolidCylinder(0.02, 0.02, [0.0, 0.0, 1.0])))
+    axis = plant.AddFrame(FixedOffsetFrame("axis", plant.world_frame(), X_WO, hand_instance))
+    joint = plant.AddJoint(RevoluteJoint("yaw", axis, hand.body_frame(), [0.0, 0.0, 1.0]))
+    plant.AddJointActuator("yaw", joint).set_controller_gains(PdControllerGains(p=2.0, d=0.05))
+    k_t, c_t = config.torsion_stiffness_Nm_rad, config.torsion_damping_Nms_rad
+    k_f, c_f = config.force_stiffness_N_m, config.force_damping_Ns_m
+    plant.AddForceElement(LinearBushingRollPitchYaw(
+        hand.body_frame(), body.body_frame(),
+        [0.0, 0.0, k_t], [0.0, 0.0, c_t], [k_f, k_f, k_f], [c_f, c_f, c_f]))
+    return hand_instance
+
+
+def add_operator_command(builder: DiagramBuilder, plant: MultibodyPlant,
+                         hand_instance: ModelInstanceIndex) -> InputPort:
+    """Commanded operator yaw [rad] → the hand's desired state (zero desired rate)."""
+    to_state = builder.AddNamedSystem("operator.desired_state", MatrixGain(np.array([[1.0], [0.0]])))
+    builder.Connect(to_state.get_output_port(), plant.get_desired_state_input_port(hand_instance))
+    return to_state.get_input_port()

@@ -1,0 +1,490 @@
+"""The compliant tactile module's sensors as Drake systems (BioIn-Tacto-like).
+
+Physics to signal, per module:
+
+- the skin is a free body tied to its mount by a linear bushing (models/sdf/tactile_module.sdf);
+  contact with an object deforms that compliant structure;
+- barometer (MPL115A2-like, about 400 Hz): the normal load transmitted through the structure,
+  i.e. the contact force on the skin along the module normal, low-passed by the polyurethane,
+  plus a baseline, noise, 10-bit quantisation over 50–115 kPa;
+- MARG chip (LSM9DS0-like, about 970 Hz) on the skin near the contact surface: Drake's
+  Accelerometer and Gyroscope on the skin body (so the chip moves, tilts and vibrates with the
+  deformed structure), the magnetometer is Earth's field expressed in the chip frame plus a
+  hard-iron offset; bias, noise and saturation at ±2 g, ±245 dps, ±2 gauss.
+
+Nothing reads an object's pose. Each stream has its own clock (rate offset per run, phase,
+per-sample timing jitter) and its own timestamps.
+
+Cost: Python callbacks cost about 0.1 ms each, so the per-tick work is done in C++ systems
+(sensors, a chain of one-tick ``ZeroOrderHold`` stages that buffers the last N physics
+ticks) and a single Python update every ``update_period_s`` processes the whole buffer for all
+modules and streams in one numba kernel.
+"""
+
+import math
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import ModelInstanceIndex
+from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import Multiplexer, ZeroOrderHold
+from pydrake.systems.sensors import Accelerometer, Gyroscope
+
+from drake_tacto.systems.blocks import BARO_CHANNELS, MARG_CHANNELS, BlockLayout
+
+#: Per-module values buffered at every physics tick:
+#: skin state q (w, x, y, z, p_WS) and v (ω_WS, v_WS) [13], generalized contact force on the
+#: skin (torque, force in W) [6], accelerometer [3] and gyroscope [3] readings in the chip frame.
+TICK_SIZE = 25
+_Q, _F, _ACC, _GYRO = 0, 16, 19, 22
+
+GRAVITY_M_S2 = 9.80665
+
+
+@dataclass
+class BarometerConfig:
+    """MPL115A2-like barometer encapsulated in the module's base."""
+
+    rate_hz: float = 400.0
+    """Nominal sample rate [Hz] (the thesis measured 402 Hz)."""
+    rate_spread: float = 0.01
+    """Std of the per-run relative rate offset (rates varied between runs on the rig)."""
+    jitter_s: float = 2.5e-4
+    """Half-width of the uniform timing jitter of each sample [s] (kept below a quarter period)."""
+    baseline_kPa: float = 101.3
+    """Reading with no contact [kPa]: ambient pressure plus the encapsulation preload."""
+    baseline_spread_kPa: float = 1.5
+    """Std of each module's baseline offset [kPa]."""
+    sensitivity_kPa_per_N: float = 1.6
+    """Pressure rise per newton of normal load through the structure [kPa/N]."""
+    time_constant_s: float = 0.004
+    """First-order lag of the pressure transfer through the polyurethane [s]."""
+    noise_kPa: float = 0.08
+    """Std of the white noise on each sample [kPa] (about 1.3 counts)."""
+    range_kPa: list[float] = field(default_factory=lambda: [50.0, 115.0])
+    """Measurement range [kPa]; readings saturate at its ends."""
+    bits: int = 10
+    """ADC resolution; counts run 0 … 2**bits − 1 over the range."""
+
+
+@dataclass
+class MargConfig:
+    """LSM9DS0-like MARG chip near the contact surface; chip frame C = skin body axes."""
+
+    rate_hz: float = 970.0
+    """Nominal sample rate [Hz] (the thesis measured 911–973.5 Hz)."""
+    rate_spread: float = 0.02
+    """Std of the per-run relative rate offset."""
+    jitter_s: float = 1.0e-4
+    """Half-width of the uniform timing jitter [s]."""
+    acc_noise_m_s2: float = 0.02
+    """Accelerometer white noise std per sample [m/s²]."""
+    acc_bias_m_s2: float = 0.05
+    """Std of each module's accelerometer bias per axis [m/s²]."""
+    acc_range_g: float = 2.0
+    """Accelerometer full scale [g]."""
+    gyro_noise_rad_s: float = 0.003
+    """Gyroscope white noise std per sample [rad/s]."""
+    gyro_bias_rad_s: float = 0.01
+    """Std of each module's gyroscope bias per axis [rad/s]."""
+    gyro_range_dps: float = 245.0
+    """Gyroscope full scale [deg/s]."""
+    mag_noise_gauss: float = 0.003
+    """Magnetometer white noise std per sample [gauss]."""
+    hard_iron_gauss: float = 0.05
+    """Std of each module's hard-iron offset per axis [gauss]."""
+    mag_range_gauss: float = 2.0
+    """Magnetometer full scale [gauss]."""
+    earth_field_W_gauss: list[float] = field(
+        default_factory=lambda: [0.19394, 0.05882, -0.46463]
+    )
+    """Earth's field in the world frame W (x north, y west, z up) [gauss]; the default is the
+    World Magnetic Model at St. John's, NL (the thesis rig), 2024-01-01."""
+
+
+@dataclass
+class TactileConfig:
+    """Sensor models of every tactile module in a scene."""
+
+    barometer: BarometerConfig = field(default_factory=BarometerConfig)
+    marg: MargConfig = field(default_factory=MargConfig)
+    update_period_s: float = 0.02
+    """Period of the batched Python update that turns buffered physics into samples [s]."""
+    noise_free: bool = False
+    """Zero every noise, bias, offset, jitter and rate spread (quantisation stays)."""
+
+
+@dataclass(frozen=True)
+class _ModuleParams:
+    """Per-module constants drawn from the seed (rates, phases, offsets, biases)."""
+
+    baro_period: np.ndarray
+    baro_phase: np.ndarray
+    baro_baseline: np.ndarray
+    marg_period: np.ndarray
+    marg_phase: np.ndarray
+    acc_bias: np.ndarray
+    gyro_bias: np.ndarray
+    hard_iron: np.ndarray
+
+
+def draw_module_params(config: TactileConfig, n_modules: int, seed: int) -> _ModuleParams:
+    """Draw each module's clock and calibration constants from ``seed``."""
+    b, m = config.barometer, config.marg
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7AC70]))
+    nf = 0.0 if config.noise_free else 1.0
+    baro_period = 1.0 / (b.rate_hz * (1.0 + nf * b.rate_spread * rng.standard_normal(n_modules)))
+    marg_period = 1.0 / (m.rate_hz * (1.0 + nf * m.rate_spread * rng.standard_normal(n_modules)))
+    return _ModuleParams(
+        baro_period=baro_period,
+        baro_phase=rng.uniform(0.25, 0.75, n_modules) * baro_period,
+        baro_baseline=b.baseline_kPa + nf * b.baseline_spread_kPa * rng.standard_normal(n_modules),
+        marg_period=marg_period,
+        marg_phase=rng.uniform(0.25, 0.75, n_modules) * marg_period,
+        acc_bias=nf * m.acc_bias_m_s2 * rng.standard_normal((n_modules, 3)),
+        gyro_bias=nf * m.gyro_bias_rad_s * rng.standard_normal((n_modules, 3)),
+        hard_iron=nf * m.hard_iron_gauss * rng.standard_normal((n_modules, 3)),
+    )
+
+
+# ----------------------------------------------------------------------------- numba kernels
+
+@numba.njit(cache=True)
+def _splitmix(x: np.uint64) -> np.uint64:
+    x = x + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+@numba.njit(cache=True)
+def _uniform(seed: int, stream: int, module: int, channel: int, k: int) -> float:
+    """Counter-based uniform draw in (0, 1): the same arguments always give the same value."""
+    x = _splitmix(np.uint64(seed) * np.uint64(0x2545F4914F6CDD1D) + np.uint64(stream))
+    x = _splitmix(x ^ (np.uint64(module) << np.uint64(40)) ^ (np.uint64(channel) << np.uint64(32)))
+    x = _splitmix(x ^ np.uint64(k))
+    return ((x >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)
+
+
+@numba.njit(cache=True)
+def _normal(seed: int, stream: int, module: int, channel: int, k: int) -> float:
+    u1 = _uniform(seed, stream, module, 2 * channel, k)
+    u2 = _uniform(seed, stream, module, 2 * channel + 1, k)
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+@numba.njit(cache=True)
+def _sample_time(phase: float, period: float, jitter: float, seed: int, stream: int,
+                 module: int, k: int) -> float:
+    return phase + k * period + jitter * (2.0 * _uniform(seed, stream, module, 99, k) - 1.0)
+
+
+@numba.njit(cache=True)
+def _normal_load(tick: np.ndarray) -> float:
+    """Contact load pressing the skin toward its mount [N] (−z of the skin frame)."""
+    w, x, y, z = tick[0], tick[1], tick[2], tick[3]
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    # Third column of R_WS (the skin's z axis in W).
+    ez0 = 2.0 * (x * z + w * y)
+    ez1 = 2.0 * (y * z - w * x)
+    ez2 = 1.0 - 2.0 * (x * x + y * y)
+    fz = ez0 * tick[_F + 3] + ez1 * tick[_F + 4] + ez2 * tick[_F + 5]
+    return -fz if fz < 0.0 else 0.0
+
+
+@numba.njit(cache=True)
+def _clip(v: float, lim: float) -> float:
+    return -lim if v < -lim else (lim if v > lim else v)
+
+
+@numba.njit(cache=True)
+def process_ticks(ticks: np.ndarray, prev: np.ndarray, lp: np.ndarray, t_end: float, h: float,
+                  seed: int, baro_period: np.ndarray, baro_phase: np.ndarray, baro_jitter: float,
+                  baseline: np.ndarray, sensitivity: float, alpha: float, baro_noise: float,
+                  p_lo: float, p_hi: float, n_counts: int, marg_period: np.ndarray,
+                  marg_phase: np.ndarray, marg_jitter: float, acc_bias: np.ndarray,
+                  acc_noise: float, acc_range: float, gyro_bias: np.ndarray, gyro_noise: float,
+                  gyro_range: float, hard_iron: np.ndarray, mag_noise: float, mag_range: float,
+                  B_W: np.ndarray, baro_out: np.ndarray, baro_count: np.ndarray,
+                  marg_out: np.ndarray, marg_count: np.ndarray) -> None:
+    """Turn N buffered physics ticks into barometer and MARG samples for every module.
+
+    ``ticks`` (N, n_modules, TICK_SIZE) holds ticks at t_end − (N−1−i)·h; ``prev`` the tick
+    at t_end − N·h. ``lp`` (n_modules) carries the low-passed normal load across calls.
+    Samples whose timestamps fall in (t_end − N·h, t_end] are written, values interpolated
+    linearly between ticks.
+    """
+    n_ticks, n_modules = ticks.shape[0], ticks.shape[1]
+    t0 = t_end - n_ticks * h
+    load = np.empty(n_ticks + 1)
+    for m in range(n_modules):
+        # Barometer: low-passed normal load at each tick.
+        load[0] = lp[m]
+        for i in range(n_ticks):
+            load[i + 1] = load[i] + alpha * (_normal_load(ticks[i, m]) - load[i])
+        lp[m] = load[n_ticks]
+        nb = 0
+        k = max(0, int(math.floor((t0 - baro_phase[m]) / baro_period[m])) - 1)
+        while True:
+            t = _sample_time(baro_phase[m], baro_period[m], baro_jitter, seed, 1, m, k)
+            if t > t_end:
+                break  # timestamps increase with k: jitter < period / 4
+            if t > t0 and nb < baro_out.shape[1]:
+                s = (t - t0) / h
+                j = min(int(s), n_ticks - 1)
+                f = s - j
+                value = load[j] * (1.0 - f) + load[j + 1] * f
+                p = baseline[m] + sensitivity * value + baro_noise * _normal(seed, 1, m, 0, k)
+                p = min(max(p, p_lo), p_hi)
+                counts = float(round((p - p_lo) / (p_hi - p_lo) * (n_counts - 1)))
+                baro_out[m, nb, 0] = t
+                baro_out[m, nb, 1] = counts
+                baro_out[m, nb, 2] = p_lo + counts * (p_hi - p_lo) / (n_counts - 1)
+                nb += 1
+            k += 1
+        baro_count[m] = nb
+        # MARG.
+        nm = 0
+        k = max(0, int(math.floor((t0 - marg_phase[m]) / marg_period[m])) - 1)
+        while True:
+            t = _sample_time(marg_phase[m], marg_period[m], marg_jitter, seed, 2, m, k)
+            if t > t_end:
+                break  # timestamps increase with k: jitter < period / 4
+            if t > t0 and nm < marg_out.shape[1]:
+                s = (t - t0) / h
+                j = min(int(s), n_ticks - 1)
+                f = s - j
+                a = prev[m] if j == 0 else ticks[j - 1, m]
+                b = ticks[j, m]
+                out = marg_out[m, nm]
+                out[0] = t
+                for c in range(3):
+                    acc = a[_ACC + c] * (1.0 - f) + b[_ACC + c] * f + acc_bias[m, c]
+                    out[1 + c] = _clip(acc + acc_noise * _normal(seed, 2, m, c, k), acc_range)
+                    gyr = a[_GYRO + c] * (1.0 - f) + b[_GYRO + c] * f + gyro_bias[m, c]
+                    out[4 + c] = _clip(gyr + gyro_noise * _normal(seed, 2, m, 3 + c, k), gyro_range)
+                w = a[0] * (1.0 - f) + b[0] * f
+                x = a[1] * (1.0 - f) + b[1] * f
+                y = a[2] * (1.0 - f) + b[2] * f
+                z = a[3] * (1.0 - f) + b[3] * f
+                n = math.sqrt(w * w + x * x + y * y + z * z)
+                w, x, y, z = w / n, x / n, y / n, z / n
+                # B_C = R_WC^T B_W (chip axes = skin axes).
+                r00 = 1 - 2 * (y * y + z * z)
+                r01 = 2 * (x * y - w * z)
+                r02 = 2 * (x * z + w * y)
+                r10 = 2 * (x * y + w * z)
+                r11 = 1 - 2 * (x * x + z * z)
+                r12 = 2 * (y * z - w * x)
+                r20 = 2 * (x * z - w * y)
+                r21 = 2 * (y * z + w * x)
+                r22 = 1 - 2 * (x * x + y * y)
+                bc0 = r00 * B_W[0] + r10 * B_W[1] + r20 * B_W[2]
+                bc1 = r01 * B_W[0] + r11 * B_W[1] + r21 * B_W[2]
+                bc2 = r02 * B_W[0] + r12 * B_W[1] + r22 * B_W[2]
+                out[7] = _clip(bc0 + hard_iron[m, 0] + mag_noise * _normal(seed, 2, m, 6, k), mag_range)
+                out[8] = _clip(bc1 + hard_iron[m, 1] + mag_noise * _normal(seed, 2, m, 7, k), mag_range)
+                out[9] = _clip(bc2 + hard_iron[m, 2] + mag_noise * _normal(seed, 2, m, 8, k), mag_range)
+                nm += 1
+            k += 1
+        marg_count[m] = nm
+
+
+# ----------------------------------------------------------------------------- Drake systems
+
+class TactileSensorBank(LeafSystem):
+    """Barometer and MARG streams of every tactile module, from buffered physics ticks.
+
+    .. pydrake_system::
+
+        name: TactileSensorBank
+        input_ports:
+        - physics_ticks
+        output_ports:
+        - marg_samples
+        - baro_samples
+        - <module>.marg
+        - <module>.barometer
+
+    ``physics_ticks``: the last ``ticks_per_update`` ticks (oldest first) of
+    ``TICK_SIZE`` values per module (see :data:`TICK_SIZE`). ``marg_samples`` and
+    ``baro_samples`` are :class:`~drake_tacto.systems.blocks.BlockLayout` blocks of the samples
+    produced during the last update period (MARG: t [s], acc [m/s²], gyro [rad/s], mag
+    [gauss] in the chip frame; barometer: t [s], counts, pressure [kPa]).
+    ``<module>.marg`` (10) and ``<module>.barometer`` (3) hold each module's latest sample.
+
+    The seed is a numeric parameter (``set_seed``): the same seed gives the same samples.
+    """
+
+    def __init__(self, *, module_names: list[str], config: TactileConfig, tick_s: float,
+                 seed: int = 0) -> None:
+        super().__init__()
+        self.module_names = list(module_names)
+        self.config = config
+        self.tick_s = float(tick_s)
+        self.ticks_per_update = max(1, round(config.update_period_s / tick_s))
+        self.update_period_s = self.ticks_per_update * self.tick_s
+        n = len(self.module_names)
+        b, m = config.barometer, config.marg
+        nf = 0.0 if config.noise_free else 1.0
+        for name, jitter, rate, spread in (("barometer", b.jitter_s, b.rate_hz, b.rate_spread),
+                                           ("marg", m.jitter_s, m.rate_hz, m.rate_spread)):
+            if rate <= 0 or nf * jitter >= 0.25 / (rate * (1 + 4 * spread)):
+                raise ValueError(f"tactile.{name}: jitter_s must stay below a quarter sample "
+                                 f"period and rate_hz must be positive (got {jitter}, {rate})")
+        fastest = lambda rate, spread: rate * (1 + 4 * nf * spread)  # noqa: E731
+        self.baro_layout = BlockLayout(
+            n, int(self.update_period_s * fastest(b.rate_hz, b.rate_spread)) + 3, len(BARO_CHANNELS))
+        self.marg_layout = BlockLayout(
+            n, int(self.update_period_s * fastest(m.rate_hz, m.rate_spread)) + 3, len(MARG_CHANNELS))
+        self._params_cache: dict[int, _ModuleParams] = {}
+
+        self._seed_index = self.DeclareNumericParameter(BasicVector([float(seed)]))
+        self.DeclareVectorInputPort("physics_ticks", self.ticks_per_update * n * TICK_SIZE)
+        self._init = self.DeclareDiscreteState(1)
+        self._prev = self.DeclareDiscreteState(n * TICK_SIZE)
+        self._lp = self.DeclareDiscreteState(n)
+        self._latest_baro = self.DeclareDiscreteState(np.full(n * 3, np.nan))
+        self._latest_marg = self.DeclareDiscreteState(np.full(n * 10, np.nan))
+        self._baro = self.DeclareDiscreteState(self.baro_layout.empty())
+        self._marg = self.DeclareDiscreteState(self.marg_layout.empty())
+        self.DeclarePeriodicDiscreteUpdateEvent(self.update_period_s, 0.0, self._update)
+        self.DeclareStateOutputPort("marg_samples", self._marg)
+        self.DeclareStateOutputPort("baro_samples", self._baro)
+        for i, name in enumerate(self.module_names):
+            self.DeclareVectorOutputPort(
+                f"{name}.marg", 10, lambda c, o, i=i: o.SetFromVector(
+                    c.get_discrete_state(self._latest_marg).value()[10 * i: 10 * i + 10]),
+                prerequisites_of_calc={self.discrete_state_ticket(self._latest_marg)})
+            self.DeclareVectorOutputPort(
+                f"{name}.barometer", 3, lambda c, o, i=i: o.SetFromVector(
+                    c.get_discrete_state(self._latest_baro).value()[3 * i: 3 * i + 3]),
+                prerequisites_of_calc={self.discrete_state_ticket(self._latest_baro)})
+
+    def set_seed(self, context, seed: int) -> None:  # noqa: ANN001
+        """Set the noise seed in this system's ``context``."""
+        context.get_mutable_numeric_parameter(self._seed_index).SetAtIndex(0, float(seed))
+
+    def module_params(self, seed: int) -> _ModuleParams:
+        """Per-module clocks and calibration constants for ``seed`` (cached)."""
+        if seed not in self._params_cache:
+            self._params_cache[seed] = draw_module_params(
+                self.config, len(self.module_names), seed)
+        return self._params_cache[seed]
+
+    def _update(self, context, discrete_state) -> None:  # noqa: ANN001
+        n = len(self.module_names)
+        ticks = self.get_input_port(0).Eval(context).reshape(self.ticks_per_update, n, TICK_SIZE)
+        seed = int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0))
+        cfg, b, m = self.config, self.config.barometer, self.config.marg
+        nf = 0.0 if cfg.noise_free else 1.0
+        if context.get_discrete_state(self._init).GetAtIndex(0) == 0.0:
+            # First update: nothing buffered yet; remember the current tick and emit nothing.
+            prev = ticks[-1].copy()
+            lp = np.array([_normal_load(prev[i]) for i in range(n)])
+            discrete_state.get_mutable_vector(self._init).SetAtIndex(0, 1.0)
+            discrete_state.get_mutable_vector(self._prev).SetFromVector(prev.ravel())
+            discrete_state.get_mutable_vector(self._lp).SetFromVector(lp)
+            return
+        p = self.module_params(seed)
+        prev = context.get_discrete_state(self._prev).value().reshape(n, TICK_SIZE)
+        lp = context.get_discrete_state(self._lp).value().copy()
+        baro_counts = np.zeros(n, dtype=np.int64)
+        marg_counts = np.zeros(n, dtype=np.int64)
+        baro = np.full((n, self.baro_layout.max_samples, self.baro_layout.n_channels), np.nan)
+        marg = np.full((n, self.marg_layout.max_samples, self.marg_layout.n_channels), np.nan)
+        process_ticks(
+            ticks, prev, lp, context.get_time(), self.tick_s, seed,
+            p.baro_period, p.baro_phase, nf * b.jitter_s, p.baro_baseline,
+            b.sensitivity_kPa_per_N, 1.0 - math.exp(-self.tick_s / b.time_constant_s),
+            nf * b.noise_kPa, b.range_kPa[0], b.range_kPa[1], 2 ** b.bits,
+            p.marg_period, p.marg_phase, nf * m.jitter_s, p.acc_bias, nf * m.acc_noise_m_s2,
+            m.acc_range_g * GRAVITY_M_S2, p.gyro_bias, nf * m.gyro_noise_rad_s,
+            math.radians(m.gyro_range_dps), p.hard_iron, nf * m.mag_noise_gauss,
+            m.mag_range_gauss, np.asarray(m.earth_field_W_gauss, dtype=float),
+            baro, baro_counts, marg, marg_counts)
+        latest_baro = context.get_discrete_state(self._latest_baro).value().reshape(n, 3).copy()
+        latest_marg = context.get_discrete_state(self._latest_marg).value().reshape(n, 10).copy()
+        for i in range(n):
+            if baro_counts[i]:
+                latest_baro[i] = baro[i, baro_counts[i] - 1]
+            if marg_counts[i]:
+                latest_marg[i] = marg[i, marg_counts[i] - 1]
+        discrete_state.get_mutable_vector(self._prev).SetFromVector(ticks[-1].ravel())
+        discrete_state.get_mutable_vector(self._lp).SetFromVector(lp)
+        discrete_state.get_mutable_vector(self._latest_baro).SetFromVector(latest_baro.ravel())
+        discrete_state.get_mutable_vector(self._latest_marg).SetFromVector(latest_marg.ravel())
+        discrete_state.get_mutable_vector(self._baro).SetFromVector(
+            self.baro_layout.pack(baro_counts, baro))
+        discrete_state.get_mutable_vector(self._marg).SetFromVector(
+            self.marg_layout.pack(marg_counts, marg))
+
+
+@dataclass
+class TactileModuleHandles:
+    """Plant handles of one tactile module."""
+
+    name: str
+    instance: ModelInstanceIndex
+    skin_body_name: str = "skin"
+    chip_frame_name: str = "chip"
+
+
+def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
+                        modules: list[TactileModuleHandles], config: TactileConfig,
+                        seed: int = 0) -> TactileSensorBank:
+    """Wire the per-tick C++ sensors, the tick buffer and the :class:`TactileSensorBank`.
+
+    Per module: Drake ``Accelerometer`` and ``Gyroscope`` at the chip frame on the skin body,
+    the skin's state and generalized contact force, multiplexed into ``TICK_SIZE`` values;
+    a chain of one-tick zero-order holds keeps the last N ticks for the bank's batched update.
+    """
+    tick_s = plant.time_step()
+    if tick_s <= 0:
+        raise ValueError("the tactile sensors need a discrete MultibodyPlant (time_step_s > 0)")
+    gravity = plant.gravity_field().gravity_vector()
+    per_module = []
+    for mod in modules:
+        skin = plant.GetBodyByName(mod.skin_body_name, mod.instance)
+        chip = plant.GetFrameByName(mod.chip_frame_name, mod.instance)
+        X_BS = chip.GetFixedPoseInBodyFrame() if chip.body().index() == skin.index() \
+            else RigidTransform()
+        acc = builder.AddNamedSystem(f"{mod.name}.accelerometer",
+                                     Accelerometer(skin, X_BS, gravity))
+        gyro = builder.AddNamedSystem(f"{mod.name}.gyroscope", Gyroscope(skin, X_BS))
+        for s in (acc, gyro):
+            builder.Connect(plant.get_body_poses_output_port(), s.get_body_poses_input_port())
+            builder.Connect(plant.get_body_spatial_velocities_output_port(),
+                            s.get_body_velocities_input_port())
+        builder.Connect(plant.get_body_spatial_accelerations_output_port(),
+                        acc.get_body_accelerations_input_port())
+        mux = builder.AddNamedSystem(f"{mod.name}.tick_mux", Multiplexer([13, 6, 3, 3]))
+        builder.Connect(plant.get_state_output_port(mod.instance), mux.get_input_port(0))
+        builder.Connect(plant.get_generalized_contact_forces_output_port(mod.instance),
+                        mux.get_input_port(1))
+        builder.Connect(acc.get_measurement_output_port(), mux.get_input_port(2))
+        builder.Connect(gyro.get_measurement_output_port(), mux.get_input_port(3))
+        per_module.append(mux)
+    bank = builder.AddNamedSystem(
+        "tactile_sensors", TactileSensorBank(module_names=[m.name for m in modules],
+                                             config=config, tick_s=tick_s, seed=seed))
+    width = len(modules) * TICK_SIZE
+    tick = builder.AddNamedSystem("tactile.tick", Multiplexer([TICK_SIZE] * len(modules)))
+    for i, mux in enumerate(per_module):
+        builder.Connect(mux.get_output_port(), tick.get_input_port(i))
+    n = bank.ticks_per_update
+    window = builder.AddNamedSystem("tactile.tick_window", Multiplexer([width] * n))
+    # Oldest first: window input i holds the tick delayed by n−1−i steps.
+    source = tick.get_output_port()
+    builder.Connect(source, window.get_input_port(n - 1))
+    for d in range(1, n):
+        delay = builder.AddNamedSystem(f"tactile.hold_{d}", ZeroOrderHold(tick_s, width))
+        builder.Connect(source, delay.get_input_port())
+        source = delay.get_output_port()
+        builder.Connect(source, window.get_input_port(n - 1 - d))
+    builder.Connect(window.get_output_port(), bank.get_input_port(0))
+    return bank
