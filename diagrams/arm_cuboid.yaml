@@ -21,11 +21,25 @@ directives:
 - add_model:
     name: cuboid
     file: package://drake_tacto/sdf/cuboid.sdf
-    default_free_body_pose: {body: {translation: [0.20, 0.0, 0.030]}}
+    default_free_body_pose: {body: {translation: [0.16, 0.0, 0.030]}}
 modules: [module_left, module_right]
 object_model: cuboid
 arm:
   model: arm
-  home_q_rad: [0.0, -0.6, 0.3, 1.87]
+  home_q_rad: [0.0, 0.0135, -0.1913, 1.7476]   # end effector 0.10 m above the table, jaws down
   jaw_force_limit_N: 5.0
-duration_s: 2.0
+duration_s: 3.0
+# Default run of `drake-tacto simulate`: descend over the cuboid, close, lift, hold.
+profiles:
+- port: arm.q_cmd
+  t_s: [0.0, 0.3, 1.0, 1.6, 2.3, 3.0]
+  values:
+  - [0.0, 0.0135, -0.1913, 1.7476]
+  - [0.0, 0.0135, -0.1913, 1.7476]
+  - [0.0, 0.0559, 0.2901, 1.2237]
+  - [0.0, 0.0559, 0.2901, 1.2237]
+  - [0.0, 0.0135, -0.1913, 1.7476]
+  - [0.0, 0.0135, -0.1913, 1.7476]
+- port: gripper.q_cmd
+  t_s: [0.0, 1.0, 1.4, 3.0]
+  values: [[0.019], [0.019], [-0.010], [-0.010]]

@@ -52,10 +52,10 @@ from pydrake.systems.primitives import Demultiplexer
 from drake_tacto import MODELS_DIR
 from drake_tacto.scene import Scenario, SceneError
 from drake_tacto.systems.controllers import (
+    actuated_joint_names,
     add_arm_position_control,
     add_operator_command,
     add_operator_hand,
-    actuated_joint_names,
     add_tendon_drive,
     set_jaw_force_limit,
 )

@@ -11,7 +11,6 @@ or a wrong type is an error that names the file and the key.
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Optional
 from pathlib import Path
 
 from pydrake.common.yaml import yaml_load_typed
@@ -85,9 +84,12 @@ class MadgwickConfig:
 class InputProfile:
     """A piecewise-linear signal for one exported input port (used by ``simulate``)."""
 
-    port: str
-    t_s: list[float]
-    values: list[list[float]]
+    port: str = ""
+    """Exported input port name, e.g. ``arm.q_cmd``."""
+    t_s: list[float] = field(default_factory=list)
+    """Knot times [s], increasing."""
+    values: list[list[float]] = field(default_factory=list)
+    """One value vector per knot, in the port's units."""
 
 
 @dataclass
@@ -104,9 +106,9 @@ class Scenario:
     """Drake contact model: point, hydroelastic, hydroelastic_with_fallback."""
     object_model: str = ""
     """Model instance whose free-body pose is exported as ``object.state`` ('' for none)."""
-    arm: Optional[ArmConfig] = None
-    underactuated_gripper: Optional[UnderactuatedGripperConfig] = None
-    operator: Optional[OperatorConfig] = None
+    arm: ArmConfig | None = None
+    underactuated_gripper: UnderactuatedGripperConfig | None = None
+    operator: OperatorConfig | None = None
     tactile: TactileConfig = field(default_factory=TactileConfig)
     madgwick: MadgwickConfig = field(default_factory=MadgwickConfig)
     duration_s: float = 2.0
@@ -126,7 +128,7 @@ def load_scenario(path: "str | Path") -> Scenario:
     try:
         scenario = yaml_load_typed(schema=Scenario, filename=str(path),
                                    defaults=_empty_scenario())
-    except RuntimeError as err:
+    except Exception as err:  # yaml_load_typed raises RuntimeError, TypeError, ...
         raise SceneError(f"{path}: {err}") from None
     _validate(scenario, path)
     return scenario
@@ -147,6 +149,8 @@ def _validate(s: Scenario, path: Path) -> None:
         raise SceneError(f"{path}: key 'contact_model' must be one of "
                          f"{sorted(_CONTACT_MODELS)}, got {s.contact_model!r}")
     for i, p in enumerate(s.profiles):
+        if not p.port:
+            raise SceneError(f"{path}: profiles[{i}]: key 'port' is required")
         if len(p.t_s) != len(p.values) or not p.t_s:
             raise SceneError(f"{path}: profiles[{i}] ({p.port}): t_s and values need the "
                              f"same, non-zero length")

@@ -112,13 +112,13 @@ def add_operator_hand(plant: MultibodyPlant, object_instance: ModelInstanceIndex
     in yaw and loose in translation, so the gripper, not the operator, holds the object.
     """
     body = plant.GetBodyByName(config.body, object_instance)
-    X_WO = plant.GetDefaultFreeBodyPose(body)
+    X_WO = plant.GetDefaultFloatingBaseBodyPose(body)
     hand_instance = plant.AddModelInstance("operator")
     hand = plant.AddRigidBody("hand", hand_instance, SpatialInertia(
         0.02, np.zeros(3), UnitInertia.SolidCylinder(0.02, 0.02, [0.0, 0.0, 1.0])))
     axis = plant.AddFrame(FixedOffsetFrame("axis", plant.world_frame(), X_WO, hand_instance))
     joint = plant.AddJoint(RevoluteJoint("yaw", axis, hand.body_frame(), [0.0, 0.0, 1.0]))
-    plant.AddJointActuator("yaw", joint).set_controller_gains(PdControllerGains(p=2.0, d=0.05))
+    plant.AddJointActuator("yaw", joint).set_controller_gains(PdControllerGains(p=50.0, d=0.5))
     k_t, c_t = config.torsion_stiffness_Nm_rad, config.torsion_damping_Nms_rad
     k_f, c_f = config.force_stiffness_N_m, config.force_damping_Ns_m
     plant.AddForceElement(LinearBushingRollPitchYaw(

@@ -16,8 +16,8 @@ Nothing reads an object's pose. Each stream has its own clock (rate offset per r
 per-sample timing jitter) and its own timestamps.
 
 Cost: Python callbacks cost about 0.1 ms each, so the per-tick work is done in C++ systems
-(sensors, a chain of one-tick ``ZeroOrderHold`` stages that buffers the last N physics
-ticks) and a single Python update every ``update_period_s`` processes the whole buffer for all
+(sensors, and zero-order holds of period N ticks at staggered offsets that together
+buffer the last N physics ticks) and a single Python update every ``update_period_s`` processes the whole buffer for all
 modules and streams in one numba kernel.
 """
 
@@ -39,7 +39,7 @@ from drake_tacto.systems.blocks import BARO_CHANNELS, MARG_CHANNELS, BlockLayout
 #: skin state q (w, x, y, z, p_WS) and v (ω_WS, v_WS) [13], generalized contact force on the
 #: skin (torque, force in W) [6], accelerometer [3] and gyroscope [3] readings in the chip frame.
 TICK_SIZE = 25
-_Q, _F, _ACC, _GYRO = 0, 16, 19, 22
+_Q, _F, _ACC, _GYRO = 0, 13, 19, 22
 
 GRAVITY_M_S2 = 9.80665
 
@@ -441,7 +441,7 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
 
     Per module: Drake ``Accelerometer`` and ``Gyroscope`` at the chip frame on the skin body,
     the skin's state and generalized contact force, multiplexed into ``TICK_SIZE`` values;
-    a chain of one-tick zero-order holds keeps the last N ticks for the bank's batched update.
+    staggered zero-order holds keep the last N ticks for the bank's batched update.
     """
     tick_s = plant.time_step()
     if tick_s <= 0:
@@ -478,13 +478,15 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
         builder.Connect(mux.get_output_port(), tick.get_input_port(i))
     n = bank.ticks_per_update
     window = builder.AddNamedSystem("tactile.tick_window", Multiplexer([width] * n))
-    # Oldest first: window input i holds the tick delayed by n−1−i steps.
+    # Window input j (oldest first) holds the tick at (k−1)·n + j + 1 when the bank updates at
+    # tick k·n: a zero-order hold of period n ticks and offset j + 1 ticks samples it. Each
+    # hold fires once per n ticks, so the buffer costs one C++ event per tick.
     source = tick.get_output_port()
+    for j in range(n - 1):
+        hold = builder.AddNamedSystem(
+            f"tactile.hold_{j + 1}", ZeroOrderHold(n * tick_s, width, (j + 1) * tick_s))
+        builder.Connect(source, hold.get_input_port())
+        builder.Connect(hold.get_output_port(), window.get_input_port(j))
     builder.Connect(source, window.get_input_port(n - 1))
-    for d in range(1, n):
-        delay = builder.AddNamedSystem(f"tactile.hold_{d}", ZeroOrderHold(tick_s, width))
-        builder.Connect(source, delay.get_input_port())
-        source = delay.get_output_port()
-        builder.Connect(source, window.get_input_port(n - 1 - d))
     builder.Connect(window.get_output_port(), bank.get_input_port(0))
     return bank

@@ -128,8 +128,8 @@ def _check_stream(source: str, key: str, value: np.ndarray, trailing: tuple[int,
     bad = ~np.isfinite(arr)
     if bad.any():
         index = int(np.argwhere(bad)[0][0])
-        kind = "NaN" if np.isnan(arr[index]).any() else "infinite value"
-        raise RunFormatError(f"{source}: key '{key}' holds a {kind} at sample {index}")
+        kind = "a NaN" if np.isnan(arr[index]).any() else "an infinite value"
+        raise RunFormatError(f"{source}: key '{key}' holds {kind} at sample {index}")
     return arr
 
 

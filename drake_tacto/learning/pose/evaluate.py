@@ -139,7 +139,7 @@ PROFILES: dict[str, EvalConfig] = {
     "quick": EvalConfig(
         windows=(5, 20, 40),
         iterations=1,
-        train=TrainConfig(epochs=4),
+        train=TrainConfig(epochs=30),
         lstm_recurrent=(32, 16),
         lstm_dense=(16, 8, 4),
         gru_recurrent=(16,),

@@ -1,0 +1,45 @@
+# Thesis chapter 2 scene: the underactuated two-finger gripper with a tactile module on
+# each phalanx (four modules) holding a cylinder that an operator turns in yaw.
+# World frame: x north, y west, z up; the gripper's fingers close in the horizontal plane and
+# a top-view camera would look down the z axis.
+name: gripper_cylinder
+time_step_s: 0.001
+contact_model: hydroelastic_with_fallback
+directives:
+- add_model: {name: gripper, file: package://drake_tacto/sdf/underactuated_gripper.sdf}
+- add_weld:
+    parent: world
+    child: gripper::base
+    X_PC: {translation: [0.0, 0.0, 0.30]}
+- add_model: {name: module_left_proximal, file: package://drake_tacto/sdf/tactile_module.sdf}
+- add_weld: {parent: gripper::left_proximal_pad, child: module_left_proximal::mount}
+- add_model: {name: module_left_distal, file: package://drake_tacto/sdf/tactile_module.sdf}
+- add_weld: {parent: gripper::left_distal_pad, child: module_left_distal::mount}
+- add_model: {name: module_right_proximal, file: package://drake_tacto/sdf/tactile_module.sdf}
+- add_weld: {parent: gripper::right_proximal_pad, child: module_right_proximal::mount}
+- add_model: {name: module_right_distal, file: package://drake_tacto/sdf/tactile_module.sdf}
+- add_weld: {parent: gripper::right_distal_pad, child: module_right_distal::mount}
+- add_model:
+    name: object
+    file: package://drake_tacto/sdf/cylinder_65.sdf
+    default_free_body_pose: {body: {translation: [0.0, 0.0, 0.30]}}
+modules: [module_left_proximal, module_left_distal, module_right_proximal, module_right_distal]
+object_model: object
+underactuated_gripper:
+  model: gripper
+  tension_limit_N: 40.0
+operator:
+  model: object
+  body: body
+  torsion_stiffness_Nm_rad: 2.0
+  torsion_damping_Nms_rad: 0.02
+  force_stiffness_N_m: 200.0
+  force_damping_Ns_m: 2.0
+duration_s: 3.0
+profiles:
+- port: gripper.tension_N
+  t_s: [0.0, 0.4, 3.0]
+  values: [[0.0, 0.0], [20.0, 20.0], [20.0, 20.0]]
+- port: operator.yaw_rad
+  t_s: [0.0, 0.8, 1.6, 2.4, 3.0]
+  values: [[0.0], [0.0], [0.3], [-0.25], [0.0]]
