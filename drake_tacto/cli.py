@@ -1,10 +1,15 @@
 """The ``drake-tacto`` command line."""
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
 from drake_tacto.scene import SceneError, load_scenario
+
+#: Experiment modules that add their subcommands: each has ``register(subparsers)`` adding
+#: one parser (``pose``, ``grasp``, ``extract``) whose sub-subcommands set ``func``.
+EXPERIMENT_CLIS: tuple[str, ...] = ()
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
@@ -47,6 +52,9 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=3, help="runs per configuration (median)")
     p.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     p.set_defaults(func=_cmd_bench)
+
+    for module_name in EXPERIMENT_CLIS:
+        importlib.import_module(module_name).register(sub)
     return parser
 
 
