@@ -79,6 +79,8 @@ class Scene:
     filters: object | None = None
     meshcat: Meshcat | None = None
     instances: dict[str, ModelInstanceIndex] = field(default_factory=dict)
+    logger: object | None = None
+    """A SampleLogger when the driving diagram logs samples (see simulate.build_driven_diagram)."""
 
     def plant_context(self, root_context: Context) -> Context:
         """The plant's context inside ``root_context``."""

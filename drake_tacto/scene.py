@@ -10,9 +10,11 @@ or a wrong type is an error that names the file and the key.
 """
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import yaml
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.parsing import ModelDirective
 
@@ -126,12 +128,75 @@ def load_scenario(path: "str | Path") -> Scenario:
     if not path.is_file():
         raise SceneError(f"{path}: scene file not found")
     try:
+        raw = yaml.load(path.read_text(), Loader=_AnyTagLoader)  # noqa: S506 (safe: no objects)
+    except yaml.YAMLError as err:
+        raise SceneError(f"{path}: not valid YAML: {err}") from None
+    if not isinstance(raw, dict):
+        raise SceneError(f"{path}: a scene file is a mapping of keys, got {type(raw).__name__}")
+    _check_schema(raw, Scenario, "", path)
+    try:
         scenario = yaml_load_typed(schema=Scenario, filename=str(path),
                                    defaults=_empty_scenario())
     except Exception as err:  # yaml_load_typed raises RuntimeError, TypeError, ...
-        raise SceneError(f"{path}: {err}") from None
+        raise SceneError(f"{path}: key 'directives': {err}") from None
     _validate(scenario, path)
     return scenario
+
+
+class _AnyTagLoader(yaml.SafeLoader):
+    """SafeLoader that reads Drake's tags (``!Rpy``, ...) as plain mappings, for checking."""
+
+
+_AnyTagLoader.add_multi_constructor(
+    "!", lambda loader, suffix, node: loader.construct_mapping(node)
+    if isinstance(node, yaml.MappingNode) else loader.construct_scalar(node))
+
+
+def _check_schema(raw: object, schema: type, key: str, path: Path) -> None:
+    """Check keys and value types of ``raw`` against a config dataclass, naming the key."""
+    if not isinstance(raw, dict):
+        raise SceneError(f"{path}: key '{key}' must be a mapping, got {raw!r}")
+    hints = typing.get_type_hints(schema)
+    names = {f.name for f in dataclasses.fields(schema)}
+    for name, value in raw.items():
+        full = f"{key}.{name}" if key else str(name)
+        if name not in names:
+            raise SceneError(f"{path}: unknown key '{full}' (known: {sorted(names)})")
+        _check_value(value, hints[name], full, path)
+    required = [f.name for f in dataclasses.fields(schema)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    for name in required:
+        if name not in raw:
+            raise SceneError(f"{path}: missing key '{f'{key}.' if key else ''}{name}'")
+
+
+def _check_value(value: object, hint: object, key: str, path: Path) -> None:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union:
+        if value is None:
+            return
+        hint = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if dataclasses.is_dataclass(hint):
+        _check_schema(value, hint, key, path)
+    elif origin is list:
+        if not isinstance(value, list):
+            raise SceneError(f"{path}: key '{key}' must be a list, got {value!r}")
+        for i, item in enumerate(value):
+            _check_value(item, args[0], f"{key}[{i}]", path)
+    elif hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise SceneError(f"{path}: key '{key}' must be a number, got {value!r}")
+    elif hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise SceneError(f"{path}: key '{key}' must be an integer, got {value!r}")
+    elif hint is bool:
+        if not isinstance(value, bool):
+            raise SceneError(f"{path}: key '{key}' must be true or false, got {value!r}")
+    elif hint is str:
+        if not isinstance(value, str):
+            raise SceneError(f"{path}: key '{key}' must be a string, got {value!r}")
+    # Drake's own types (ModelDirective) are checked by yaml_load_typed.
 
 
 def _empty_scenario() -> Scenario:
@@ -140,7 +205,7 @@ def _empty_scenario() -> Scenario:
 
 def _validate(s: Scenario, path: Path) -> None:
     if not s.name:
-        raise SceneError(f"{path}: key 'name' is required")
+        raise SceneError(f"{path}: key 'name' must not be empty")
     if not s.directives:
         raise SceneError(f"{path}: key 'directives' is required and must not be empty")
     if s.time_step_s <= 0:

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from drake_tacto.builder import Scene, build_scene
 from drake_tacto.scene import Scenario, SceneError
+from drake_tacto.systems.logger import SampleLogger
 
 
 @dataclass
@@ -66,9 +67,13 @@ def default_inputs(scenario: Scenario) -> dict[str, np.ndarray]:
 
 
 def build_driven_diagram(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int = 0,
-                         sensors: bool = True, source: str = "<scenario>",
-                         ) -> tuple[Diagram, Scene]:
-    """The scene's Diagram with its inputs driven by the scenario's profiles (or defaults)."""
+                         sensors: bool = True, log_samples: bool = False,
+                         source: str = "<scenario>") -> tuple[Diagram, Scene]:
+    """The scene's Diagram with its inputs driven by the scenario's profiles (or defaults).
+
+    With ``log_samples`` a :class:`~drake_tacto.systems.logger.SampleLogger` records every
+    sensor sample; it is ``scene.logger``.
+    """
     scene = build_scene(scenario, meshcat=meshcat, seed=seed, sensors=sensors, source=source)
     builder = DiagramBuilder()
     inner = builder.AddNamedSystem("scene", scene.diagram)
@@ -98,6 +103,10 @@ def build_driven_diagram(scenario: Scenario, *, meshcat: Meshcat | None = None, 
         builder.Connect(src.get_output_port(), port)
     for i in range(inner.num_output_ports()):
         builder.ExportOutput(inner.get_output_port(i), inner.get_output_port(i).get_name())
+    if log_samples and scene.sensors is not None:
+        scene.logger = SampleLogger.AddToBuilder(
+            builder, inner.GetOutputPort("marg_samples"), inner.GetOutputPort("baro_samples"),
+            sensors=scene.sensors)
     diagram = builder.Build()
     diagram.set_name(f"{scenario.name}_driven")
     return diagram, scene

@@ -1,0 +1,108 @@
+"""Scene files → Diagrams: exported ports and clear errors for bad scene files."""
+
+import textwrap
+
+import numpy as np
+import pytest
+from conftest import scenario
+from pydrake.systems.analysis import Simulator
+
+from drake_tacto.builder import build_scene
+from drake_tacto.scene import SceneError, load_scenario
+from drake_tacto.simulate import build_driven_diagram
+
+EXPECTED = {
+    "arm_cuboid": (
+        {"arm.q_cmd": 4, "gripper.q_cmd": 1},
+        {"arm.state": 12, "arm.efforts_Nm": 4, "gripper.forces_N": 2, "object.state": 13,
+         "q_WC": 8, "delta_q": 8, "module_left.q_WC": 4, "module_right.q_WC": 4,
+         "module_left.marg": 10, "module_left.barometer": 3, "module_right.marg": 10,
+         "module_right.barometer": 3}),
+    "gripper_cylinder": (
+        {"gripper.tension_N": 2, "operator.yaw_rad": 1},
+        {"gripper.state": 8, "object.state": 13, "q_WC": 16, "delta_q": 16,
+         **{f"module_{s}_{p}.{k}": n for s in ("left", "right") for p in ("proximal", "distal")
+            for k, n in (("marg", 10), ("barometer", 3), ("q_WC", 4))}}),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_exported_ports_present_sized_and_connected(name):
+    s = scenario(name)
+    scene = build_scene(s)
+    inputs, outputs = EXPECTED[name]
+    d = scene.diagram
+    for port, size in inputs.items():
+        assert d.GetInputPort(port).size() == size, port
+    for port, size in outputs.items():
+        assert d.GetOutputPort(port).size() == size, port
+    n = len(s.modules)
+    for block in ("marg_samples", "baro_samples"):
+        layout = getattr(scene.sensors, f"{block[:4]}_layout")
+        assert layout.n_modules == n
+        assert d.GetOutputPort(block).size() == layout.size
+    # Driven by its profiles, every output evaluates: all internal inputs are connected.
+    diagram, _ = build_driven_diagram(s)
+    sim = Simulator(diagram)
+    sim.Initialize()
+    sim.AdvanceTo(0.05)
+    ctx = sim.get_context()
+    for i in range(diagram.num_output_ports()):
+        port = diagram.get_output_port(i)
+        value = port.Eval(ctx)
+        if port.get_name().endswith("q_WC"):
+            np.testing.assert_allclose(np.linalg.norm(np.reshape(value, (-1, 4)), axis=1), 1.0,
+                                       atol=1e-9)
+
+
+def _write(tmp_path, text: str):
+    path = tmp_path / "scene.yaml"
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+GOOD = """\
+name: bench
+directives:
+- add_model: {name: module, file: package://drake_tacto/sdf/tactile_module.sdf}
+- add_weld: {parent: world, child: module::mount}
+modules: [module]
+"""
+
+
+def test_good_minimal_scene_loads(tmp_path):
+    s = load_scenario(_write(tmp_path, GOOD))
+    scene = build_scene(s, source="scene.yaml")
+    assert scene.port_names()[1][:1] == ["plant.state"]
+
+
+@pytest.mark.parametrize("text, words", [
+    (GOOD.replace("tactile_module.sdf", "no_such_model.sdf"),
+     ["scene.yaml", "directives", "no_such_model.sdf"]),
+    (GOOD.replace("name: bench\n", ""), ["scene.yaml", "name"]),
+    (GOOD + "time_step_s: fast\n", ["scene.yaml", "time_step_s"]),
+    (GOOD + "tactile: {barometer: {rate_hz: [1, 2]}}\n", ["scene.yaml", "rate_hz"]),
+    (GOOD + "tactil: {}\n", ["scene.yaml", "tactil"]),
+    (GOOD.replace("modules: [module]", "modules: [modul]"), ["scene.yaml", "modules", "modul"]),
+    (GOOD + "contact_model: soft\n", ["scene.yaml", "contact_model", "soft"]),
+    (GOOD + "profiles: [{port: arm.q_cmd, t_s: [1, 0], values: [[0], [1]]}]\n",
+     ["scene.yaml", "profiles", "t_s"]),
+])
+def test_bad_scene_files_name_file_and_key(tmp_path, text, words):
+    path = _write(tmp_path, text)
+    with pytest.raises(SceneError) as info:
+        build_scene(load_scenario(path), source=str(path))
+    message = str(info.value)
+    for word in words:
+        assert word in message, (word, message)
+
+
+def test_missing_scene_file_is_named(tmp_path):
+    with pytest.raises(SceneError, match="nowhere.yaml"):
+        load_scenario(tmp_path / "nowhere.yaml")
+
+
+def test_profile_for_unknown_port_is_named(tmp_path):
+    path = _write(tmp_path, GOOD + "profiles: [{port: arm.q_cmd, t_s: [0], values: [[0]]}]\n")
+    with pytest.raises(SceneError, match="arm.q_cmd"):
+        build_driven_diagram(load_scenario(path), source=str(path))
