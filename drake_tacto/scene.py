@@ -80,6 +80,9 @@ class MadgwickConfig:
     """Filter gain β (the real device's ROS pipeline used 0.1)."""
     use_magnetometer: bool = False
     """MARG variant when true, IMU (gyroscope + accelerometer) otherwise."""
+    start_time_s: float = 0.1
+    """The filters start (initialise from the accelerometer, and magnetometer) at this time
+    [s], once the scene has settled; earlier samples are ignored."""
 
 
 @dataclass

@@ -257,6 +257,8 @@ def madgwick_block_update(
             gz = block[i + 6] - gyro_bias[k, 2]
             mx, my, mz = block[i + 7], block[i + 8], block[i + 9]
             if initialised[k] == 0.0:
+                if not t >= t_last[k]:  # before the filter's start time
+                    continue
                 qw, qx, qy, qz = _initial_step(ax, ay, az, mx, my, mz, use_magnetometer)
                 q_prev[k, 0], q_prev[k, 1], q_prev[k, 2], q_prev[k, 3] = qw, qx, qy, qz
                 initialised[k] = 1.0
@@ -389,6 +391,9 @@ class MadgwickFilter(LeafSystem):
         update_period_s: period of the discrete update [s]; the upstream block period.
         gyro_bias_rad_s: subtracted from the gyroscope, shape (3,) or (n_modules, 3)
             [rad/s]; None for zero.
+        start_time_s: samples before this time [s] are ignored; the first one at or after
+            it initialises the quaternion (lets the rig settle, as the real pipeline's
+            start-up pause did).
     """
 
     def __init__(
@@ -400,6 +405,7 @@ class MadgwickFilter(LeafSystem):
         use_magnetometer: bool = False,
         update_period_s: float,
         gyro_bias_rad_s: np.ndarray | None = None,
+        start_time_s: float = 0.0,
     ) -> None:
         super().__init__()
         if int(n_modules) < 1 or int(max_samples) < 1:
@@ -423,7 +429,7 @@ class MadgwickFilter(LeafSystem):
         identity = np.tile([1.0, 0.0, 0.0, 0.0], n)
         self._q_index = self.DeclareDiscreteState(identity)
         self._q_prev_index = self.DeclareDiscreteState(identity)
-        self._t_last_index = self.DeclareDiscreteState(np.zeros(n))
+        self._t_last_index = self.DeclareDiscreteState(np.full(n, float(start_time_s)))
         self._initialised_index = self.DeclareDiscreteState(np.zeros(n))
         self.DeclarePeriodicDiscreteUpdateEvent(update_period_s, 0.0, self._update)
         self._q_port = self.DeclareStateOutputPort("q_WC", self._q_index)

@@ -1,0 +1,174 @@
+"""The tactile modules' signals come from the simulated contact mechanics."""
+
+import numpy as np
+import pytest
+from conftest import run, scenario, window
+from pydrake.common.eigen_geometry import Quaternion
+from pydrake.math import RotationMatrix
+from pydrake.systems.analysis import Simulator
+
+from drake_tacto.scene import InputProfile
+from drake_tacto.simulate import build_driven_diagram
+from drake_tacto.systems.tactile import GRAVITY_M_S2
+
+
+def _without_weight(s):
+    s.directives = [d for d in s.directives if not (d.add_model and d.add_model.name == "weight")]
+    s.object_model = ""
+    return s
+
+
+def test_no_contact_gives_baseline_pressure_within_noise():
+    s = _without_weight(scenario("module_press"))
+    _, scene, _ = run(s, 0.6, seed=3)
+    baro = scene.logger.baro_array(0)
+    assert 0.6 * 400 * 0.9 < len(baro) < 0.6 * 400 * 1.1
+    p = scene.sensors.module_params(3)
+    cfg = s.tactile.barometer
+    kPa_per_count = (cfg.range_kPa[1] - cfg.range_kPa[0]) / (2 ** cfg.bits - 1)
+    expected = p.baro_baseline[0]
+    tolerance = 4 * np.hypot(cfg.noise_kPa, kPa_per_count / np.sqrt(12))
+    assert abs(baro[:, 2] - expected).max() < tolerance
+    assert abs(baro[:, 2].mean() - expected) < 0.1 * tolerance + kPa_per_count
+
+
+def test_pressure_increases_with_known_loads():
+    masses = [0.05, 0.1, 0.2, 0.4]
+    readings = []
+    for m in masses:
+        s = scenario("module_press", noise_free=True)
+        diagram, scene = build_driven_diagram(s, log_samples=True)
+        sim = Simulator(diagram)
+        plant_context = scene.plant_context(sim.get_mutable_context())
+        scene.plant.GetBodyByName("body", scene.instances["weight"]).SetMass(plant_context, m)
+        sim.Initialize()
+        sim.AdvanceTo(0.5)
+        baro = window(scene.logger.baro_array(0), 0.3, 0.5)
+        readings.append(baro[:, 2].mean())
+    assert np.all(np.diff(readings) > 0), readings
+    # The rise is the structure's sensitivity times the weight (quantisation aside).
+    cfg = scenario("module_press").tactile.barometer
+    rise = np.array(readings) - cfg.baseline_kPa
+    np.testing.assert_allclose(rise, cfg.sensitivity_kPa_per_N * GRAVITY_M_S2 * np.array(masses),
+                               rtol=0.05, atol=0.07)
+
+
+def test_accelerometer_reads_gravity_in_chip_frame_at_rest():
+    s = _without_weight(scenario("module_press", noise_free=True))
+    _, scene, _ = run(s, 0.3)
+    marg = window(scene.logger.marg_array(0), 0.1, 0.3)
+    assert len(marg) > 150
+    # Chip z is the module's outward normal, up here: a resting accelerometer reads +g on z.
+    np.testing.assert_allclose(marg[:, 1:4].mean(axis=0), [0, 0, GRAVITY_M_S2], atol=0.02)
+    assert marg[:, 1:4].std(axis=0).max() < 1e-3
+    # The magnetometer reads Earth's field in the chip frame (aligned with W here).
+    np.testing.assert_allclose(marg[:, 7:10].mean(axis=0), s.tactile.marg.earth_field_W_gauss,
+                               atol=1e-4)
+
+
+def test_gyroscope_reads_a_known_rotation_rate():
+    s = scenario("arm_cuboid", noise_free=True)
+    home = s.arm.home_q_rad
+    rate = 1.0  # rad/s about the base (world z)
+    s.profiles = [InputProfile(port="arm.q_cmd", t_s=[0.0, 0.2, 1.2],
+                               values=[home, home, [rate * 1.0] + home[1:]])]
+    diagram, scene, sim = run(s, 1.0)
+    marg = window(scene.logger.marg_array(0), 0.6, 1.0)
+    gyro = marg[:, 4:7]
+    np.testing.assert_allclose(np.linalg.norm(gyro, axis=1).mean(), rate, rtol=0.03)
+    # Direction: world z seen in the chip frame.
+    pc = scene.plant_context(sim.get_mutable_context())
+    skin = scene.plant.GetBodyByName("skin", scene.modules[0].instance)
+    R_WC = scene.plant.EvalBodyPoseInWorld(pc, skin).rotation()
+    direction = R_WC.inverse() @ np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(gyro.mean(axis=0) / rate, direction, atol=0.05)
+
+
+@pytest.fixture(scope="module")
+def held_grasp():
+    """The arm scene's default run: descend, close on the cuboid, lift, hold (3 s)."""
+    s = scenario("arm_cuboid", noise_free=True)
+    s.madgwick.use_magnetometer = True
+    diagram, scene, sim = run(s, 3.0)
+    return s, diagram, scene, sim
+
+
+def test_held_grasp_is_stable_without_rattling(held_grasp):
+    s, diagram, scene, sim = held_grasp
+    ctx = sim.get_context()
+    obj = diagram.GetOutputPort("object.state").Eval(ctx)
+    assert obj[6] > 0.08, "the cuboid was lifted"
+    assert np.linalg.norm(obj[10:13]) < 2e-3 and np.linalg.norm(obj[7:10]) < 0.05
+    for m in range(2):
+        marg = window(scene.logger.marg_array(m), 2.8, 3.0)
+        acc, gyro = marg[:, 1:4], marg[:, 4:7]
+        assert np.linalg.norm(acc.mean(axis=0)) == pytest.approx(GRAVITY_M_S2, rel=0.01)
+        assert acc.std(axis=0).max() < 0.05, "accelerometer rattles in the held grasp"
+        assert np.abs(gyro).max() < 0.01, "gyroscope sees motion in the held grasp"
+        baro = window(scene.logger.baro_array(m), 2.8, 3.0)
+        assert np.ptp(baro[:, 1]) <= 2, "steady pressure in the held grasp"
+        # Both jaws squeeze at the force limit: the pressure rise matches the load.
+        rise = baro[:, 2].mean() - s.tactile.barometer.baseline_kPa
+        expected = s.tactile.barometer.sensitivity_kPa_per_N * s.arm.jaw_force_limit_N
+        assert rise == pytest.approx(expected, rel=0.15)
+
+
+def _angle_deg(R_a: RotationMatrix, R_b: RotationMatrix) -> float:
+    return np.degrees(R_a.inverse().multiply(R_b).ToAngleAxis().angle())
+
+
+def test_filtered_orientation_matches_module_orientation_in_held_grasp(held_grasp):
+    s, diagram, scene, sim = held_grasp
+    ctx = sim.get_context()
+    pc = scene.plant_context(sim.get_mutable_context())
+    # Madgwick's Earth frame E: z up, x along the horizontal magnetic field.
+    B = np.asarray(s.tactile.marg.earth_field_W_gauss)
+    R_WE = RotationMatrix.MakeZRotation(np.arctan2(B[1], B[0]))
+    for mod in scene.modules:
+        skin = scene.plant.GetBodyByName("skin", mod.instance)
+        R_WC = scene.plant.EvalBodyPoseInWorld(pc, skin).rotation()
+        q = diagram.GetOutputPort(f"{mod.name}.q_WC").Eval(ctx)
+        R_EC = RotationMatrix(Quaternion(q / np.linalg.norm(q)))
+        assert _angle_deg(R_WE.inverse() @ R_WC, R_EC) < 2.0
+
+
+def test_imu_filter_tilt_matches_in_held_grasp():
+    s = scenario("arm_cuboid", noise_free=True)
+    diagram, scene, sim = run(s, 3.0, log=False)
+    ctx = sim.get_context()
+    pc = scene.plant_context(sim.get_mutable_context())
+    for mod in scene.modules:
+        R_WC = scene.plant.EvalBodyPoseInWorld(
+            pc, scene.plant.GetBodyByName("skin", mod.instance)).rotation()
+        q = diagram.GetOutputPort(f"{mod.name}.q_WC").Eval(ctx)
+        R_EC = RotationMatrix(Quaternion(q / np.linalg.norm(q)))
+        up_true = R_WC.inverse() @ np.array([0, 0, 1.0])
+        up_est = R_EC.inverse() @ np.array([0, 0, 1.0])
+        assert np.degrees(np.arccos(np.clip(up_true @ up_est, -1, 1))) < 2.0
+
+
+def test_same_seed_same_logs_other_seed_other_noise():
+    def logs(seed):
+        _, scene, _ = run(scenario("module_press"), 0.3, seed=seed)
+        return scene.logger.marg_array(0), scene.logger.baro_array(0)
+
+    a, b, c = logs(7), logs(7), logs(8)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert a[0].shape[0] > 0 and a[1].shape[0] > 0
+    n = min(len(a[0]), len(c[0]))
+    assert not np.allclose(a[0][:n, 1:], c[0][:n, 1:])
+    assert not np.array_equal(a[0][:n, 0], c[0][:n, 0]), "each run has its own sample clock"
+
+
+def test_streams_have_their_own_rates_and_jitter():
+    _, scene, _ = run(scenario("module_press"), 1.0, seed=1)
+    marg, baro = scene.logger.marg_array(0), scene.logger.baro_array(0)
+    dt_m, dt_b = np.diff(marg[:, 0]), np.diff(baro[:, 0])
+    assert np.all(dt_m > 0) and np.all(dt_b > 0)
+    assert 1 / dt_m.mean() == pytest.approx(970, rel=0.1)
+    assert 1 / dt_b.mean() == pytest.approx(400, rel=0.05)
+    assert dt_m.std() > 1e-5 and dt_b.std() > 1e-5, "timestamps jitter"
+    # Saturation: counts within the 10-bit range; the accelerometer within ±2 g.
+    assert baro[:, 1].min() >= 0 and baro[:, 1].max() <= 1023
+    assert np.abs(marg[:, 1:4]).max() <= 2 * GRAVITY_M_S2
