@@ -16,8 +16,8 @@ Nothing reads an object's pose. Each stream has its own clock (rate offset per r
 per-sample timing jitter) and its own timestamps.
 
 Cost: Python callbacks cost about 0.1 ms each, so the per-tick work is done in C++ systems
-(sensors, and zero-order holds of period N ticks at staggered offsets that together
-buffer the last N physics ticks) and a single Python update every ``update_period_s`` processes the whole buffer for all
+(sensors, and two levels of staggered zero-order holds that together buffer the last N
+physics ticks) and a single Python update every ``update_period_s`` processes the whole buffer for all
 modules and streams in one numba kernel.
 """
 
@@ -29,7 +29,7 @@ import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
-from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem, OutputPort
 from pydrake.systems.primitives import Multiplexer, ZeroOrderHold
 from pydrake.systems.sensors import Accelerometer, Gyroscope
 
@@ -477,16 +477,30 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
     for i, mux in enumerate(per_module):
         builder.Connect(mux.get_output_port(), tick.get_input_port(i))
     n = bank.ticks_per_update
-    window = builder.AddNamedSystem("tactile.tick_window", Multiplexer([width] * n))
-    # Window input j (oldest first) holds the tick at (k−1)·n + j + 1 when the bank updates at
-    # tick k·n: a zero-order hold of period n ticks and offset j + 1 ticks samples it. Each
-    # hold fires once per n ticks, so the buffer costs one C++ event per tick.
-    source = tick.get_output_port()
-    for j in range(n - 1):
-        hold = builder.AddNamedSystem(
-            f"tactile.hold_{j + 1}", ZeroOrderHold(n * tick_s, width, (j + 1) * tick_s))
-        builder.Connect(source, hold.get_input_port())
-        builder.Connect(hold.get_output_port(), window.get_input_port(j))
-    builder.Connect(source, window.get_input_port(n - 1))
-    builder.Connect(window.get_output_port(), bank.get_input_port(0))
+    # Two levels of staggered zero-order holds buffer the last n = k·l ticks with k + l − 2
+    # C++ systems: level 1 (period k ticks, offsets 1..k−1) gives blocks of k ticks, level 2
+    # (period n ticks, offsets k, 2k, ...) keeps l − 1 earlier blocks. Oldest first.
+    k = min((d for d in range(1, n + 1) if n % d == 0), key=lambda d: d + n // d)
+    blocks = _staggered(builder, tick.get_output_port(), k, 1, tick_s, width, "tactile.tick")
+    window = _staggered(builder, blocks, n // k, k, tick_s, k * width, "tactile.block")
+    builder.Connect(window, bank.get_input_port(0))
     return bank
+
+
+def _staggered(builder: DiagramBuilder, source: OutputPort, count: int, stride: int,
+               tick_s: float, width: int, name: str) -> OutputPort:
+    """``count`` consecutive samples of ``source`` spaced ``stride`` ticks, oldest first.
+
+    Hold j (period count·stride ticks, offset (j+1)·stride ticks) keeps the sample taken
+    (count−1−j)·stride ticks before the holds' common period ends; the newest is ``source``.
+    """
+    if count == 1:
+        return source
+    mux = builder.AddNamedSystem(f"{name}_window", Multiplexer([width] * count))
+    for j in range(count - 1):
+        hold = builder.AddNamedSystem(f"{name}_hold_{j + 1}", ZeroOrderHold(
+            count * stride * tick_s, width, (j + 1) * stride * tick_s))
+        builder.Connect(source, hold.get_input_port())
+        builder.Connect(hold.get_output_port(), mux.get_input_port(j))
+    builder.Connect(source, mux.get_input_port(count - 1))
+    return mux.get_output_port()

@@ -1,0 +1,102 @@
+"""HTML replays, Diagram pictures and the ``drake-tacto simulate`` command."""
+
+import base64
+import re
+import shutil
+import subprocess
+
+import msgpack
+import numpy as np
+import pytest
+from conftest import scenario
+
+from drake_tacto import DIAGRAMS_DIR
+from drake_tacto.cli import main
+from drake_tacto.simulate import simulate
+
+
+def recorded_animations(html: str) -> list[dict]:
+    """The set_animation commands embedded in a Meshcat StaticHtml page."""
+    chunks = re.findall(r'fetch\("data:application/octet-binary;base64,([A-Za-z0-9+/=]+)"\)', html)
+    commands = [msgpack.unpackb(base64.b64decode(c), raw=False, strict_map_key=False)
+                for c in chunks]
+    return [c for c in commands if c.get("type") == "set_animation"]
+
+
+@pytest.fixture(scope="module")
+def replay(tmp_path_factory):
+    out = tmp_path_factory.mktemp("replay")
+    s = scenario("arm_cuboid")
+    summary, _, _ = simulate(s, duration_s=1.5, html=out / "arm.html", svg=out / "arm.svg",
+                             progress=False)
+    return out, summary
+
+
+def test_html_holds_the_recorded_animation(replay):
+    out, summary = replay
+    html = (out / "arm.html").read_text()
+    assert "<html" in html and "meshcat" in html.lower()
+    [animation] = recorded_animations(html)
+    assert animation["options"]["play"] is True
+    paths = {a["path"] for a in animation["animations"]}
+    assert "/drake/visualizer/arm/gripper_left" in paths
+    assert "/drake/visualizer/module_left/skin" in paths
+    # The jaws descend between 0.3 s and 1.0 s: their recorded z positions move.
+    track = next(a for a in animation["animations"]
+                 if a["path"] == "/drake/visualizer/arm/gripper_left")
+    positions = next(t for t in track["clip"]["tracks"] if t["name"] == ".position")
+    keys = positions["keys"]
+    assert len(keys) == pytest.approx(1.5 * 30, abs=2)
+    z = np.array([k["value"][2] for k in keys])
+    assert z[0] - z[-1] > 0.04
+    assert summary.sim_time_s == 1.5 and summary.wall_time_s > 0
+
+
+def test_svg_shows_the_diagram(replay):
+    out, _ = replay
+    svg = (out / "arm.svg").read_text()
+    assert svg.lstrip().startswith("<?xml") and "<svg" in svg
+    for name in ("plant", "tactile_sensors", "madgwick"):  # systems of the scene
+        assert name in svg
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium")
+def test_replay_opens_in_a_headless_browser(replay, tmp_path):
+    out, _ = replay
+    png = tmp_path / "shot.png"
+    subprocess.run(
+        ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
+         "--enable-unsafe-swiftshader", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
+         f"--user-data-dir={tmp_path / 'profile'}", "--window-size=640,480",
+         "--virtual-time-budget=4000", f"--screenshot={png}", (out / "arm.html").as_uri()],
+        check=True, capture_output=True, timeout=120)
+    from matplotlib.image import imread
+
+    image = imread(png)[..., :3]
+    assert image.shape[:2] == (480, 640)
+    # The wooden table top (diffuse 0.55 0.45 0.35) is drawn: brownish pixels exist.
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    brown = (r > g + 0.04) & (g > b + 0.04)
+    assert brown.mean() > 0.005, "the page rendered the scene, not a blank canvas"
+
+
+def test_cli_simulate_prints_one_summary_line(tmp_path, capsys):
+    html = tmp_path / "press.html"
+    code = main(["simulate", str(DIAGRAMS_DIR / "module_press.yaml"), "--duration", "0.2",
+                 "--seed", "3", "--html", str(html)])
+    assert code == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert re.fullmatch(r"simulated 0\.20 s in [\d.]+ s wall time \(real-time factor [\d.]+\)",
+                        lines[-1])
+    assert recorded_animations(html.read_text())
+
+
+def test_cli_reports_bad_scene_and_keeps_existing_output(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\ndirectives: []\n")
+    html = tmp_path / "keep.html"
+    html.write_text("previous replay")
+    assert main(["simulate", str(bad), "--html", str(html)]) == 2
+    assert "bad.yaml" in capsys.readouterr().err
+    assert html.read_text() == "previous replay"
