@@ -183,9 +183,13 @@ def align_run(record: RunRecord, name: str, config: AlignmentConfig | None = Non
         n_frames_dropped=int((~keep).sum()),
         mean_label_offset_s=float(kept_offsets.mean()),
         max_label_offset_s=float(kept_offsets.max()),
-        label_offset_by_stream_s={s: float(o) for s, o in zip(streams, kept_offsets.mean(axis=1), strict=True)},
+        label_offset_by_stream_s={
+            s: float(o) for s, o in zip(streams, kept_offsets.mean(axis=1), strict=True)
+        },
         mean_row_offset_s=float(np.abs(sample_t - t_rows).mean()),
-        mean_rows_per_frame=float(np.diff(label_row).mean()) if len(label_row) > 1 else float("nan"),
+        mean_rows_per_frame=float(np.diff(label_row).mean())
+        if len(label_row) > 1
+        else float("nan"),
     )
     return AlignedRun(
         name=name,

@@ -114,7 +114,9 @@ def _arrays(record: RunRecord) -> dict[str, np.ndarray]:
     return out
 
 
-def _check_stream(source: str, key: str, value: np.ndarray, trailing: tuple[int, ...]) -> np.ndarray:
+def _check_stream(
+    source: str, key: str, value: np.ndarray, trailing: tuple[int, ...]
+) -> np.ndarray:
     """Shape, dtype and finiteness of one array; returns it as float64."""
     try:
         arr = np.asarray(value, dtype=np.float64)

@@ -46,11 +46,11 @@ from drake_tacto.learning.pose.align import AlignedRun, AlignmentConfig, align_f
 from drake_tacto.learning.pose.dataset import list_runs
 from drake_tacto.learning.pose.models import (
     LINEAR_KINDS,
-    ModelCost,
     ModelSpec,
     TrainConfig,
     TrainHistory,
     YawModel,
+    describe,
     fit_model,
     load_model,
     model_cost,
@@ -58,8 +58,6 @@ from drake_tacto.learning.pose.models import (
     save_model,
 )
 from drake_tacto.learning.pose.windows import WindowSet, make_windows
-
-METRICS = ("mae", "mse", "r2", "ev")
 
 
 @dataclass(frozen=True)
@@ -153,7 +151,9 @@ PROFILES: dict[str, EvalConfig] = {
 # --------------------------------------------------------------------------- data
 
 
-def load_runs(dataset_dir: str | os.PathLike[str], config: EvalConfig | None = None) -> list[AlignedRun]:
+def load_runs(
+    dataset_dir: str | os.PathLike[str], config: EvalConfig | None = None
+) -> list[AlignedRun]:
     """Read, align and order the runs of a dataset directory as ``config`` says."""
     config = config or EvalConfig()
     runs = align_files(list_runs(dataset_dir), config.alignment)
@@ -215,7 +215,9 @@ def rolling_folds(windows: WindowSet, n_splits: int = 4) -> list[Fold]:
         start, end = windows.start_row[train], windows.end_row[train]
         kept = train[read[end + 1] - read[start] == 0]
         if not len(kept):
-            raise ValueError(f"fold {k}: no training window left after purging; use a smaller window")
+            raise ValueError(
+                f"fold {k}: no training window left after purging; use a smaller window"
+            )
         assert_no_leakage(windows, kept, val)
         folds.append(Fold(k, kept, val, len(train) - len(kept)))
     return folds
@@ -254,10 +256,12 @@ class FitResult:
 
 @dataclass
 class CVResult:
-    """All fits of one (kind, window); ``final_model`` is the last fold's iteration 0."""
+    """All fits of one (kind, window); ``final_model`` is the model of ``final_fit``, the
+    last fold's iteration 0 (trained on the most data)."""
 
     fits: list[FitResult]
-    final_model: YawModel | None
+    final_model: YawModel
+    final_fit: FitResult
 
 
 def cross_validate(
@@ -273,7 +277,7 @@ def cross_validate(
     folds = rolling_folds(windows, config.n_splits)
     iterations = 1 if spec.kind in LINEAR_KINDS else config.iterations
     fits: list[FitResult] = []
-    final: YawModel | None = None
+    final, final_fit = None, None
     bar = tqdm(
         total=len(folds) * iterations,
         desc=f"{spec.kind} w={spec.window} folds",
@@ -284,22 +288,37 @@ def cross_validate(
         for it in range(iterations):
             fit_seed = seed + 1000 * fold.index + it
             model, history = fit_model(
-                spec, train, val, config=config.train, device=device, seed=fit_seed, progress=progress
+                spec,
+                train,
+                val,
+                config=config.train,
+                device=device,
+                seed=fit_seed,
+                progress=progress,
             )
             y_pred = model.predict(val.gather())
-            fits.append(
-                FitResult(
-                    spec.kind, spec.window, fold.index, it, fit_seed,
-                    regression_metrics(val.y, y_pred), len(fold.train), len(fold.val),
-                    fold.n_purged, history, fold.val, y_pred,
-                )
-            )  # fmt: skip
+            fit = FitResult(
+                kind=spec.kind,
+                window=spec.window,
+                fold=fold.index,
+                iteration=it,
+                seed=fit_seed,
+                metrics=regression_metrics(val.y, y_pred),
+                n_train=len(fold.train),
+                n_val=len(fold.val),
+                n_purged=fold.n_purged,
+                history=history,
+                val_index=fold.val,
+                y_pred=y_pred,
+            )
+            fits.append(fit)
             if fold is folds[-1] and it == 0:
-                final = model
+                final, final_fit = model, fit
             bar.set_postfix(mae=f"{fits[-1].metrics['mae']:.4f}")
             bar.update()
     bar.close()
-    return CVResult(fits, final)
+    assert final is not None and final_fit is not None
+    return CVResult(fits, final, final_fit)
 
 
 # --------------------------------------------------------------------------- sweep
@@ -330,6 +349,37 @@ def _provenance(dataset_dir: Path, runs: Sequence[AlignedRun], **extra: Any) -> 
     }
 
 
+def _write_summaries(
+    out_dir: Path,
+    fits: list[FitResult],
+    architectures: dict[str, str],
+    details: dict[str, dict[str, Any]],
+    config: EvalConfig,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[Path]]:
+    """Window table, comparison table (with each compared kind's cost ``details``),
+    per-fit CSVs and the sweep plots."""
+    window_rows = report.summarize(
+        f for f in fits if f.kind in config.sweep_models and f.window in config.windows
+    )
+    comparison_rows = report.summarize(
+        f for f in fits if f.window == config.compare_window and f.kind in config.compare_models
+    )
+    for row in comparison_rows:
+        row |= {"architecture": architectures[row["model"]], **details[row["model"]]}
+    sweep_fits = [f for f in fits if config.sweep_models and f.kind == config.sweep_models[0]]
+    files = [
+        *report.write_window_tables(out_dir / "window_sweep", window_rows, architectures),
+        *report.write_comparison_tables(
+            out_dir / "model_comparison", comparison_rows, config.compare_window
+        ),
+        report.write_fits_csv(out_dir / "cv_results.csv", fits),
+        report.write_history_csv(out_dir / "loss_history.csv", fits),
+        report.plot_metrics_vs_window(out_dir / "metrics_vs_window.png", window_rows),
+        report.plot_loss_curves(out_dir / "loss_curves.png", sweep_fits or fits),
+    ]
+    return window_rows, comparison_rows, files
+
+
 def run_window_sweep(
     dataset_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -346,11 +396,14 @@ def run_window_sweep(
     ``config`` overrides the named ``profile``.
     """
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
-    config = config or EvalConfig.profile(profile)
-    torch_device = resolve_device(device)
+    if config is None:
+        config = EvalConfig.profile(profile)
+    else:
+        profile = "custom"
+    device = str(resolve_device(device))
     runs = load_runs(dataset_dir, config)
     out_dir.mkdir(parents=True, exist_ok=True)
-    meta = _provenance(dataset_dir, runs, profile=profile, device=str(torch_device), seed=seed)
+    meta = _provenance(dataset_dir, runs, profile=profile, device=device, seed=seed)
     files = [report.write_json(out_dir / "config.json", {**meta, "config": config.to_dict()})]
     files.append(report.write_alignment_csv(out_dir / "alignment.csv", runs))
 
@@ -358,21 +411,27 @@ def run_window_sweep(
     compare = plan.setdefault(config.compare_window, [])
     compare += [k for k in config.compare_models if k not in compare]
     fits: list[FitResult] = []
-    costs: dict[str, ModelCost] = {}
+    architectures: dict[str, str] = {}
+    details: dict[str, dict[str, Any]] = {}  # cost figures per compared kind
     for window in sorted(plan):
         windows = windows_for(runs, window, config)
         for kind in plan[window]:
             spec = config.spec(kind, windows.n_features, window)
+            architectures[kind] = describe(spec)
             result = cross_validate(
                 windows, spec, config, device=device, seed=seed, progress=progress
             )
             fits += result.fits
             if window == config.compare_window and kind in config.compare_models:
-                assert result.final_model is not None
-                costs[kind] = model_cost(result.final_model, latency_repeats=config.latency_repeats)
+                cost = model_cost(result.final_model, latency_repeats=config.latency_repeats)
+                details[kind] = {
+                    "n_params": cost.n_params,
+                    "flops": cost.flops,
+                    "latency_ms": 1e3 * cost.latency_s,
+                }
                 path = out_dir / "models" / f"{kind}_w{window}.safetensors"
                 path.parent.mkdir(exist_ok=True)
-                extra = {**meta, "fold": config.n_splits - 1, "metrics": result.fits[-1].metrics}
+                extra = {**meta, "fold": result.final_fit.fold, "metrics": result.final_fit.metrics}
                 files.append(save_model(path, result.final_model, extra=extra))
         if window == config.compare_window:
             files.append(
@@ -382,20 +441,10 @@ def run_window_sweep(
                 )
             )  # fmt: skip
 
-    window_rows = report.summarize(f for f in fits if f.kind in config.sweep_models and f.window in config.windows)
-    comparison_rows = report.summarize(
-        f for f in fits if f.window == config.compare_window and f.kind in config.compare_models
+    window_rows, comparison_rows, tables = _write_summaries(
+        out_dir, fits, architectures, details, config
     )
-    for row in comparison_rows:
-        cost = costs[row["model"]]
-        row |= {"n_params": cost.n_params, "flops": cost.flops, "latency_ms": 1e3 * cost.latency_s}
-    files += report.write_window_tables(out_dir / "window_sweep", window_rows)
-    files += report.write_comparison_tables(out_dir / "model_comparison", comparison_rows, config.compare_window)
-    files.append(report.write_fits_csv(out_dir / "cv_results.csv", fits))
-    files.append(report.write_history_csv(out_dir / "loss_history.csv", fits))
-    files.append(report.plot_metrics_vs_window(out_dir / "metrics_vs_window.png", window_rows))
-    sweep_fits = [f for f in fits if f.kind == config.sweep_models[0]] if config.sweep_models else []
-    files.append(report.plot_loss_curves(out_dir / "loss_curves.png", sweep_fits or fits))
+    files += tables
     return SweepResult(out_dir, fits, window_rows, comparison_rows, files)
 
 
@@ -430,7 +479,11 @@ def train_model(
 
     Sizes and optimiser settings come from ``config`` (default: the named ``profile``).
     """
-    config = config or EvalConfig.profile(profile)
+    if config is None:
+        config = EvalConfig.profile(profile)
+    else:
+        profile = "custom"
+    device = str(resolve_device(device))
     runs = load_runs(dataset_dir, config)
     windows = windows_for(runs, window, config)
     fold = rolling_folds(windows, config.n_splits)[-1]
@@ -441,7 +494,7 @@ def train_model(
     )
     metrics = regression_metrics(val.y, model.predict(val.gather()))
     extra = _provenance(
-        Path(dataset_dir), runs, profile=profile, seed=seed, metrics=metrics,
+        Path(dataset_dir), runs, profile=profile, device=device, seed=seed, metrics=metrics,
         best_epoch=history.best_epoch, config=config.to_dict(),
     )  # fmt: skip
     path = save_model(model_path, model.to("cpu"), extra=extra)
@@ -490,7 +543,9 @@ def evaluate_model(
         result.files = [
             report.write_json(out_dir / "metrics.json", summary),
             report.write_predictions_csv(out_dir / "predictions.csv", windows, y_pred),
-            report.plot_prediction_trace(out_dir / "predictions.png", windows, {model.spec.kind: y_pred}),
+            report.plot_prediction_trace(
+                out_dir / "predictions.png", windows, {model.spec.kind: y_pred}
+            ),
         ]
     return result
 

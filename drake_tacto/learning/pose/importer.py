@@ -85,7 +85,9 @@ def _assemble(streams: _Streams, source: str, meta: dict[str, Any]) -> RunRecord
     t0 = min((float(np.min(t)) for t, _ in everything if len(t)), default=0.0)
     cam_t, cam_yaw = _sorted_unique(streams.camera[0] - t0, streams.camera[1])
     modules = []
-    for i, (pressure, imu, mag) in enumerate(zip(streams.pressure, streams.imu, streams.mag, strict=True)):
+    for i, (pressure, imu, mag) in enumerate(
+        zip(streams.pressure, streams.imu, streams.mag, strict=True)
+    ):
         if len(mag[0]) == 0:
             raise ValueError(f"{source}: module {i} has no magnetometer samples")
         tb, counts = _sorted_unique(pressure[0] - t0, pressure[1])
@@ -127,11 +129,15 @@ def _read_csv(path: Path, columns: Sequence[str]) -> dict[str, np.ndarray]:
     missing = [c for c in columns if c not in header]
     if missing:
         raise ValueError(f"{path}: missing column '{missing[0]}' (header: {', '.join(header)})")
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, usecols=[header.index(c) for c in columns])
+    data = np.loadtxt(
+        path, delimiter=",", skiprows=1, ndmin=2, usecols=[header.index(c) for c in columns]
+    )
     return {c: data[:, k] for k, c in enumerate(columns)}
 
 
-def _per_module(path: Path, table: dict[str, np.ndarray], value_cols: Sequence[str]) -> list[tuple[np.ndarray, np.ndarray]]:
+def _per_module(
+    path: Path, table: dict[str, np.ndarray], value_cols: Sequence[str]
+) -> list[tuple[np.ndarray, np.ndarray]]:
     module = table["module"]
     if np.any(module != np.round(module)) or np.any(module < 0):
         raise ValueError(f"{path}: column 'module' must hold module indices 0, 1, ...")
@@ -150,7 +156,9 @@ def import_csv_run(
     directory = Path(directory)
     layout = layout or CsvLayout()
     files = {k: directory / v for k, v in asdict(layout).items()}
-    pressure = _per_module(files["pressure"], _read_csv(files["pressure"], ["t_s", "module", "counts"]), ["counts"])
+    pressure = _per_module(
+        files["pressure"], _read_csv(files["pressure"], ["t_s", "module", "counts"]), ["counts"]
+    )
     imu_cols = ["ax", "ay", "az", "gx", "gy", "gz"]
     imu = _per_module(files["imu"], _read_csv(files["imu"], ["t_s", "module", *imu_cols]), imu_cols)
     mag_cols = ["mx", "my", "mz"]
@@ -196,7 +204,13 @@ class BagTopics:
 
     def __post_init__(self) -> None:
         if not len(self.pressure) == len(self.imu) == len(self.mag) > 0:
-            raise ValueError(f"BagTopics needs one pressure, imu and mag topic per module, got {self}")
+            raise ValueError(
+                f"BagTopics needs one pressure, imu and mag topic per module, got {self}"
+            )
+        topics = [*self.pressure, *self.imu, *self.mag, self.angle]
+        repeated = sorted({t for t in topics if topics.count(t) > 1})
+        if repeated:
+            raise ValueError(f"BagTopics names topic {repeated[0]} for more than one stream")
 
 
 def _message_values(topic: str, msgtype: str, msg: Any) -> list[float]:
@@ -242,7 +256,9 @@ def import_bag_run(
         for c in connections:
             role = role_of[c.topic][0]
             if c.msgtype not in _ALLOWED[role]:
-                raise ValueError(f"{path}: {role} topic {c.topic} has type {c.msgtype}, expected one of {sorted(_ALLOWED[role])}")
+                raise ValueError(
+                    f"{path}: {role} topic {c.topic} has type {c.msgtype}, expected one of {sorted(_ALLOWED[role])}"
+                )
         for connection, stamp_ns, raw in reader.messages(connections=connections):
             msg = reader.deserialize(raw, connection.msgtype)
             header = getattr(msg, "header", None)
@@ -250,7 +266,9 @@ def import_bag_run(
                 t = header.stamp.sec + 1e-9 * header.stamp.nanosec
             else:
                 t = 1e-9 * stamp_ns
-            samples[connection.topic].append((t, _message_values(connection.topic, connection.msgtype, msg)))
+            samples[connection.topic].append(
+                (t, _message_values(connection.topic, connection.msgtype, msg))
+            )
 
     def stream(topic: str) -> tuple[np.ndarray, np.ndarray]:
         rows = samples[topic]

@@ -102,6 +102,16 @@ class ModelSpec:
         return cls(**{**data, "recurrent": tuple(data["recurrent"]), "dense": tuple(data["dense"])})
 
 
+def describe(spec: ModelSpec) -> str:
+    """Short architecture text, e.g. ``"LSTM 512-256, dense 128-64-32"``."""
+    if spec.kind == "ridge":
+        return f"ridge, alpha={spec.ridge_alpha:g}"
+    if spec.kind == "linear":
+        return "least squares"
+    text = f"{spec.kind.upper()} " + "-".join(map(str, spec.recurrent))
+    return text + (", dense " + "-".join(map(str, spec.dense)) if spec.dense else "")
+
+
 def compact_spec(n_features: int, window: int) -> ModelSpec:
     """The compact on-board model: GRU 64 -> LayerNorm -> dense 32 -> scalar."""
     return ModelSpec("gru", n_features, window, recurrent=(64,), dense=(32,))
@@ -117,7 +127,9 @@ class RecurrentRegressor(nn.Module):
         super().__init__()
         cell = nn.LSTM if spec.kind == "lstm" else nn.GRU
         sizes = (spec.n_features, *spec.recurrent)
-        self.rnns = nn.ModuleList(cell(a, b, batch_first=True) for a, b in itertools.pairwise(sizes))
+        self.rnns = nn.ModuleList(
+            cell(a, b, batch_first=True) for a, b in itertools.pairwise(sizes)
+        )
         self.norms = nn.ModuleList(nn.LayerNorm(h) for h in spec.recurrent)
         head: list[nn.Module] = []
         width = spec.recurrent[-1]
@@ -167,7 +179,9 @@ class YawModel:
         """Yaw [rad] for raw (unstandardised) windows of shape (n, window, F)."""
         expected = (self.spec.window, self.spec.n_features)
         if windows.ndim != 3 or windows.shape[1:] != expected:
-            raise ValueError(f"windows of shape {windows.shape}, expected (n, {expected[0]}, {expected[1]})")
+            raise ValueError(
+                f"windows of shape {windows.shape}, expected (n, {expected[0]}, {expected[1]})"
+            )
         return self._predict_standardized(self.standardizer.transform(windows))
 
     def _predict_standardized(self, x: np.ndarray) -> np.ndarray:
@@ -353,6 +367,56 @@ def _fit_linear(model: LinearYawModel, train: WindowSet, val: WindowSet | None) 
     return TrainHistory(train_loss=[_mae(model, train)], val_loss=val_loss)
 
 
+class _DeviceWindows:
+    """Standardised windows on a torch device, gathered batch by batch."""
+
+    def __init__(self, windows: WindowSet, samples: torch.Tensor) -> None:
+        device = samples.device
+        self.samples = samples
+        self.end = torch.as_tensor(windows.end_row, device=device)
+        self.y = torch.as_tensor(windows.y, dtype=torch.float32, device=device)
+        self.offsets = torch.arange(1 - windows.window, 1, device=device)
+
+    def __len__(self) -> int:
+        return len(self.end)
+
+    def x(self, index: torch.Tensor | slice) -> torch.Tensor:
+        """(B, window, F) inputs of the windows ``index``."""
+        return self.samples[self.end[index, None] + self.offsets]
+
+
+def _train_epoch(
+    net: nn.Module,
+    data: _DeviceWindows,
+    optimizer: torch.optim.Optimizer,
+    batch_size: int,
+    generator: torch.Generator,
+) -> float:
+    """One shuffled pass with the L1 loss; returns the mean batch MAE [rad]."""
+    net.train()
+    loss_fn = nn.L1Loss()
+    order = torch.randperm(len(data), generator=generator).to(data.samples.device)
+    total = torch.zeros((), device=data.samples.device)
+    for first in range(0, len(order), batch_size):
+        idx = order[first : first + batch_size]
+        loss = loss_fn(net(data.x(idx)), data.y[idx])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        total += loss.detach() * len(idx)
+    return float(total) / len(order)
+
+
+def _mean_abs_error(net: nn.Module, data: _DeviceWindows, batch_size: int = 4096) -> float:
+    net.eval()
+    with torch.inference_mode():
+        err = sum(
+            (net(data.x(slice(i, i + batch_size))) - data.y[i : i + batch_size]).abs().sum()
+            for i in range(0, len(data), batch_size)
+        )
+    return float(err) / len(data)
+
+
 def _fit_recurrent(
     model: RecurrentYawModel,
     train: WindowSet,
@@ -367,54 +431,31 @@ def _fit_recurrent(
     net = model.to(device).net
     with torch.no_grad():
         net.head[-1].bias.fill_(float(train.y.mean()))
-    offsets = torch.arange(1 - train.window, 1, device=device)
 
-    def tensors(
-        ws: WindowSet, samples: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        if samples is None:
-            samples = torch.as_tensor(model.standardizer.transform(ws.samples), device=device)
-        end = torch.as_tensor(ws.end_row, device=device)
-        return samples, end, torch.as_tensor(ws.y, dtype=torch.float32, device=device)
+    def on_device(samples: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(model.standardizer.transform(samples), device=device)
 
-    tr_samples, tr_end, tr_y = tensors(train)
-    has_val = val is not None and len(val) > 0
-    if val is not None and has_val:
-        shared = tr_samples if val.samples is train.samples else None
-        va_samples, va_end, va_y = tensors(val, shared)
+    samples = on_device(train.samples)
+    tr = _DeviceWindows(train, samples)
+    va = None
+    if val is not None and len(val):
+        va = _DeviceWindows(
+            val, samples if val.samples is train.samples else on_device(val.samples)
+        )
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
-    loss_fn = nn.L1Loss()
     history = TrainHistory()
-    best_loss, best_state = float("inf"), None
+    best_state = None
     epochs = tqdm(range(config.epochs), desc="epochs", leave=False, disable=not progress)
     for epoch in epochs:
-        net.train()
-        order = torch.randperm(len(tr_end), generator=generator).to(device)
-        total = torch.zeros((), device=device)
-        for first in range(0, len(order), config.batch_size):
-            idx = order[first : first + config.batch_size]
-            loss = loss_fn(net(tr_samples[tr_end[idx, None] + offsets]), tr_y[idx])
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            total += loss.detach() * len(idx)
-        history.train_loss.append(float(total) / len(order))
-        if has_val:
-            net.eval()
-            with torch.inference_mode():
-                err = sum(
-                    (net(va_samples[va_end[i : i + 4096, None] + offsets]) - va_y[i : i + 4096])
-                    .abs()
-                    .sum()
-                    for i in range(0, len(va_end), 4096)
-                )
-            history.val_loss.append(float(err) / len(va_end))
-            epochs.set_postfix(train=history.train_loss[-1], val=history.val_loss[-1])
-            if history.val_loss[-1] < best_loss:
-                best_loss, history.best_epoch = history.val_loss[-1], epoch
-                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-        else:
+        history.train_loss.append(_train_epoch(net, tr, optimizer, config.batch_size, generator))
+        if va is None:
             history.best_epoch = epoch
+            continue
+        history.val_loss.append(_mean_abs_error(net, va))
+        epochs.set_postfix(train=history.train_loss[-1], val=history.val_loss[-1])
+        if history.val_loss[-1] < history.val_loss[history.best_epoch] or best_state is None:
+            history.best_epoch = epoch
+            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
     if best_state is not None:
         net.load_state_dict(best_state)
     return history
@@ -522,9 +563,12 @@ def load_model(path: str | os.PathLike[str]) -> YawModel:
             )
     extra = sorted(set(tensors) - set(expected))
     if extra:
-        raise ValueError(f"{path}: unexpected tensor '{extra[0]}' for the architecture in {sidecar}")
+        raise ValueError(
+            f"{path}: unexpected tensor '{extra[0]}' for the architecture in {sidecar}"
+        )
     model.standardizer = Standardizer(
-        tensors.pop("standardizer.mean").double().numpy(), tensors.pop("standardizer.std").double().numpy()
+        tensors.pop("standardizer.mean").double().numpy(),
+        tensors.pop("standardizer.std").double().numpy(),
     )
     model.load_weight_tensors(tensors)
     return model

@@ -54,7 +54,9 @@ def summarize(fits: Iterable[FitResult]) -> list[dict[str, Any]]:
     for fit in fits:
         groups[(fit.kind, fit.window)].append(fit)
     rows = []
-    for (kind, window), group in sorted(groups.items(), key=lambda kv: (MODEL_KINDS.index(kv[0][0]), kv[0][1])):
+    for (kind, window), group in sorted(
+        groups.items(), key=lambda kv: (MODEL_KINDS.index(kv[0][0]), kv[0][1])
+    ):
         row: dict[str, Any] = {"model": kind, "window": window, "n_fits": len(group)}
         for metric in METRIC_LABELS:
             values = np.array([f.metrics[metric] for f in group])
@@ -73,7 +75,9 @@ def _markdown_table(header: Sequence[str], body: Sequence[Sequence[str]]) -> str
     return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in body])
 
 
-def write_window_tables(stem: Path, rows: Sequence[dict[str, Any]]) -> list[Path]:
+def write_window_tables(
+    stem: Path, rows: Sequence[dict[str, Any]], architectures: dict[str, str]
+) -> list[Path]:
     """``stem.md`` (one thesis-style table per model, best MAE in bold) and ``stem.csv``."""
     parts = ["# Window-size sweep", ""]
     for kind in dict.fromkeys(r["model"] for r in rows):
@@ -84,7 +88,7 @@ def write_window_tables(stem: Path, rows: Sequence[dict[str, Any]]) -> list[Path
             cells = [str(r["window"])] + [_cell(r, m) for m in METRIC_LABELS]
             body.append([f"**{c}**" for c in cells] if r is best else cells)
         parts += [
-            f"## {MODEL_NAMES[kind]}",
+            f"## {MODEL_NAMES[kind]}: {architectures[kind]}",
             "",
             f"Mean ± std over {mine[0]['n_fits']} fits (folds × iterations); MAE in rad, "
             "MSE in rad². Best MAE in bold.",
@@ -100,12 +104,22 @@ def write_window_tables(stem: Path, rows: Sequence[dict[str, Any]]) -> list[Path
 def write_comparison_tables(stem: Path, rows: Sequence[dict[str, Any]], window: int) -> list[Path]:
     """``stem.md`` and ``stem.csv``: the models at one window, with their cost figures."""
     body = [
-        [MODEL_NAMES[r["model"]]]
+        [MODEL_NAMES[r["model"]], r["architecture"]]
         + [_cell(r, m) for m in METRIC_LABELS]
         + [f"{r['n_params']:,}", f"{r['flops']:,}", f"{r['latency_ms']:.3f}"]
         for r in rows
     ]
-    header = ["Model", "MAE", "MSE", "R²", "EXP", "Parameters", "FLOPs / prediction", "CPU latency [ms]"]
+    header = [
+        "Model",
+        "Architecture",
+        "MAE",
+        "MSE",
+        "R²",
+        "EXP",
+        "Parameters",
+        "FLOPs / prediction",
+        "CPU latency [ms]",
+    ]
     md = stem.with_suffix(".md")
     md.write_text(
         f"# Model comparison, window {window}\n\nMean ± std over folds × iterations; MAE in "
@@ -219,11 +233,15 @@ def _colormap(n: int) -> list[Any]:
     return [colormaps["viridis"](x) for x in np.linspace(0, 0.9, max(n, 1))]
 
 
-def plot_prediction_trace(path: Path, windows: WindowSet, predictions: dict[str, np.ndarray]) -> Path:
+def plot_prediction_trace(
+    path: Path, windows: WindowSet, predictions: dict[str, np.ndarray]
+) -> Path:
     """True and predicted yaw [rad] against label number, one panel per model; vertical
     lines mark run boundaries."""
     fig = Figure(figsize=(12, 2.6 * max(len(predictions), 1) + 0.6), layout="constrained")
-    axes = np.atleast_1d(fig.subplots(max(len(predictions), 1), 1, sharex=True, squeeze=False)[:, 0])
+    axes = np.atleast_1d(
+        fig.subplots(max(len(predictions), 1), 1, sharex=True, squeeze=False)[:, 0]
+    )
     x = np.arange(len(windows))
     boundaries = np.flatnonzero(np.diff(windows.run_id)) + 0.5
     for ax, (name, y_pred) in zip(axes, predictions.items(), strict=False):
@@ -246,4 +264,3 @@ def plot_predictions(path: Path, windows: WindowSet, fits: Sequence[FitResult]) 
     return plot_prediction_trace(
         path, windows.select(fits[0].val_index), {f.kind: f.y_pred for f in fits}
     )
-

@@ -16,7 +16,11 @@ import numpy as np
 from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, write_run
 
 #: (name, diameter [m]) of the thesis' three cylinders.
-THESIS_OBJECTS: tuple[tuple[str, float], ...] = (("cyl57", 0.057), ("cyl65", 0.065), ("cyl80", 0.080))
+THESIS_OBJECTS: tuple[tuple[str, float], ...] = (
+    ("cyl57", 0.057),
+    ("cyl65", 0.065),
+    ("cyl80", 0.080),
+)
 
 
 def jittered_clock(rng: np.random.Generator, rate_hz: float, duration_s: float) -> np.ndarray:

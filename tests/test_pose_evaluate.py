@@ -1,0 +1,158 @@
+"""Cross-validation: leakage, metrics, tiny end-to-end training, the sweep and its outputs."""
+
+import csv
+import dataclasses
+
+import numpy as np
+import pytest
+from sklearn.metrics import (
+    explained_variance_score,
+    mean_absolute_error,
+    mean_squared_error,
+    r2_score,
+)
+
+from drake_tacto.learning.pose.evaluate import (
+    EvalConfig,
+    assert_no_leakage,
+    evaluate_model,
+    load_runs,
+    read_config,
+    regression_metrics,
+    rolling_folds,
+    run_window_sweep,
+    train_model,
+    windows_for,
+)
+from drake_tacto.learning.pose.models import ModelSpec, TrainConfig, fit_model, load_model
+from drake_tacto.learning.pose.report import summarize
+from drake_tacto.learning.pose.synthetic import write_synthetic_dataset
+
+TINY = EvalConfig(
+    windows=(5, 10),
+    iterations=2,
+    compare_window=10,
+    train=TrainConfig(epochs=2, batch_size=64),
+    lstm_recurrent=(8, 4),
+    lstm_dense=(4,),
+    gru_recurrent=(4,),
+    gru_dense=(),
+    label_stride=2,
+    latency_repeats=1,
+)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("yaw")
+    objects = (("cyl57", 0.057), ("cyl80", 0.080))
+    write_synthetic_dataset(out, objects=objects, runs_per_object=2, duration_s=4.0, n_modules=2)
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(dataset):
+    return load_runs(dataset, TINY)
+
+
+def test_folds_do_not_leak(runs):
+    windows = windows_for(runs, 20, dataclasses.replace(TINY, label_stride=1))
+    folds = rolling_folds(windows, 4)
+    assert len(folds) == 4
+    assert sum(f.n_purged for f in folds) > 0  # some boundaries fall inside a run
+    for fold in folds:
+        assert fold.train.max() < fold.val.min()
+        train_rows, val_rows = windows.covered_rows(fold.train), windows.covered_rows(fold.val)
+        assert not np.intersect1d(train_rows, val_rows).size
+        assert_no_leakage(windows, fold.train, fold.val)
+    sizes = [len(f.val) for f in folds]
+    assert max(sizes) - min(sizes) <= 1  # TimeSeriesSplit's equal validation blocks
+    # Growing training sets: each fold trains on everything before its validation block.
+    assert all(len(a.train) < len(b.train) for a, b in zip(folds, folds[1:], strict=False))
+    last = folds[-1]
+    with pytest.raises(AssertionError, match="sample rows shared"):
+        assert_no_leakage(windows, np.arange(last.val.min()), last.val)
+    with pytest.raises(AssertionError, match="is not before validation"):
+        assert_no_leakage(windows, last.val, last.train)
+
+
+def test_metrics_equal_sklearn():
+    rng = np.random.default_rng(1)
+    y = np.pi / 2 + 0.2 * rng.standard_normal(300)
+    p = y + 0.05 * rng.standard_normal(300) + 0.01
+    m = regression_metrics(y, p)
+    assert m["mae"] == mean_absolute_error(y, p)
+    assert m["mse"] == mean_squared_error(y, p)
+    assert m["r2"] == r2_score(y, p)
+    assert m["ev"] == explained_variance_score(y, p)
+
+
+def test_tiny_training_loss_falls(runs):
+    windows = windows_for(runs, 8, TINY)
+    fold = rolling_folds(windows, 4)[-1]
+    spec = ModelSpec("lstm", windows.n_features, 8, recurrent=(16, 8), dense=(8,))
+    config = TrainConfig(epochs=8, batch_size=32, learning_rate=3e-3)
+    model, history = fit_model(
+        spec, windows.select(fold.train), windows.select(fold.val), config=config, device="cpu"
+    )
+    assert len(history.train_loss) == len(history.val_loss) == 8
+    assert history.train_loss[-1] < 0.7 * history.train_loss[0]
+    assert history.val_loss[history.best_epoch] == min(history.val_loss)
+    # The kept weights are the best epoch's.
+    val = windows.select(fold.val)
+    mae = np.mean(np.abs(model.predict(val.gather()) - val.y))
+    assert mae == pytest.approx(min(history.val_loss), rel=1e-4)
+
+
+def test_window_sweep_outputs(dataset, tmp_path):
+    result = run_window_sweep(dataset, tmp_path, "quick", "cpu", 7, config=TINY, progress=False)
+    # lstm at windows 5 and 10 (4 folds x 2 iterations), gru at 10 (x 2), ridge/linear x 1.
+    assert len(result.fits) == 8 + 8 + 8 + 4 + 4
+    assert [r["window"] for r in result.window_rows] == [5, 10]
+    assert [r["model"] for r in result.comparison_rows] == ["lstm", "gru", "ridge", "linear"]
+    for name in [
+        "config.json", "alignment.csv", "cv_results.csv", "loss_history.csv",
+        "window_sweep.md", "window_sweep.csv", "model_comparison.md", "model_comparison.csv",
+        "metrics_vs_window.png", "loss_curves.png", "predictions_w10.png",
+        "models/lstm_w10.safetensors", "models/ridge_w10.json",
+    ]:  # fmt: skip
+        assert (tmp_path / name).is_file(), name
+    assert read_config(tmp_path / "config.json") == TINY
+    md = (tmp_path / "window_sweep.md").read_text()
+    assert "| Window | MAE | MSE | R² | EXP |" in md and " ± " in md
+    assert "## LSTM (thesis): LSTM 8-4, dense 4" in md
+    assert "| GRU (compact) | GRU 4 |" in (tmp_path / "model_comparison.md").read_text()
+    with (tmp_path / "cv_results.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    seeds = {int(r["seed"]) for r in rows if r["model"] == "lstm"}
+    assert seeds == {7 + 1000 * fold + it for fold in range(4) for it in range(2)}
+    lstm5 = [f for f in result.fits if f.kind == "lstm" and f.window == 5]
+    summary = summarize(lstm5)[0]
+    assert summary["mae_mean"] == pytest.approx(np.mean([f.metrics["mae"] for f in lstm5]))
+    assert summary["r2_std"] == pytest.approx(np.std([f.metrics["r2"] for f in lstm5]))
+    gru = next(r for r in result.comparison_rows if r["model"] == "gru")
+    assert gru["n_params"] > 0 and gru["flops"] > 0 and gru["latency_ms"] > 0
+    assert load_model(tmp_path / "models" / "gru_w10.safetensors").spec.recurrent == (4,)
+
+
+def test_train_then_evaluate(dataset, tmp_path):
+    report = train_model(
+        dataset, tmp_path / "gru.safetensors", kind="gru", window=10, config=TINY,
+        device="cpu", progress=False,
+    )  # fmt: skip
+    assert report.model_path.is_file() and set(report.metrics) == {"mae", "mse", "r2", "ev"}
+    assert len(report.history.train_loss) == 2
+    result = evaluate_model(report.model_path, dataset, tmp_path / "eval")
+    assert result.n_labels > 0 and len(result.per_run) == 4
+    for name in ("metrics.json", "predictions.csv", "predictions.png"):
+        assert (tmp_path / "eval" / name).is_file()
+
+
+def test_profiles():
+    full = EvalConfig.profile("full")
+    assert full.windows == tuple(range(5, 61, 5)) and full.n_splits == 4 and full.iterations == 6
+    assert full.train == TrainConfig(epochs=400, batch_size=128, learning_rate=2.5e-4)
+    assert full.lstm_recurrent == (512, 256) and full.lstm_dense == (128, 64, 32)
+    assert EvalConfig.from_dict(full.to_dict()) == full
+    with pytest.raises(ValueError, match="unknown profile"):
+        EvalConfig.profile("medium")

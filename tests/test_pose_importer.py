@@ -1,0 +1,175 @@
+"""Importers: per-topic CSV files, and ROS 2 / ROS 1 bags written here with rosbags' writers."""
+
+import numpy as np
+import pytest
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import Writer
+from rosbags.typesys import Stores, get_typestore
+
+from drake_tacto.learning.pose.dataset import read_run, write_run
+from drake_tacto.learning.pose.importer import (
+    GAUSS_PER_TESLA,
+    BagTopics,
+    import_bag_run,
+    import_csv_run,
+    kpa_to_counts,
+)
+from drake_tacto.learning.pose.synthetic import synthetic_run
+
+T0 = 1_700_000_000.0  # recording clock (Unix time) of the run's first sample
+
+
+@pytest.fixture
+def record():
+    return synthetic_run(5, n_modules=2, duration_s=0.5)
+
+
+def _earliest(record):
+    starts = [record.camera_t_s[0]]
+    starts += [t for m in record.modules for t in (m.baro_t_s[0], m.marg_t_s[0])]
+    return min(starts)
+
+
+def _assert_same_run(back, record, atol):
+    shift = _earliest(record)
+    np.testing.assert_allclose(back.camera_t_s, record.camera_t_s - shift, atol=atol)
+    np.testing.assert_allclose(back.camera_yaw_rad, record.camera_yaw_rad, atol=1e-12)
+    for a, b in zip(back.modules, record.modules, strict=True):
+        np.testing.assert_allclose(a.baro_t_s, b.baro_t_s - shift, atol=atol)
+        np.testing.assert_allclose(a.baro_counts, b.baro_counts, atol=1e-6)
+        np.testing.assert_allclose(a.marg_t_s, b.marg_t_s - shift, atol=atol)
+        np.testing.assert_allclose(a.acc_m_s2, b.acc_m_s2, atol=1e-12)
+        np.testing.assert_allclose(a.gyro_rad_s, b.gyro_rad_s, atol=1e-12)
+        np.testing.assert_allclose(a.mag_gauss, b.mag_gauss, atol=1e-12)
+    assert back.meta["source"] == "real" and back.meta["n_modules"] == record.n_modules
+
+
+def _write_csv(path, header, rows):
+    np.savetxt(path, rows, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
+
+
+def test_csv_round_trip(tmp_path, record):
+    pressure, imu, mag = [], [], []
+    for i, m in enumerate(record.modules):
+        pressure.append(
+            np.column_stack([m.baro_t_s + T0, np.full(len(m.baro_t_s), i), m.baro_counts])
+        )
+        imu.append(
+            np.column_stack(
+                [m.marg_t_s + T0, np.full(len(m.marg_t_s), i), m.acc_m_s2, m.gyro_rad_s]
+            )
+        )
+        mag.append(np.column_stack([m.marg_t_s + T0, np.full(len(m.marg_t_s), i), m.mag_gauss]))
+    pressure = np.vstack(pressure)
+    pressure = np.vstack([pressure, pressure[:3]])  # repeated samples are dropped
+    _write_csv(tmp_path / "pressure.csv", ["t_s", "module", "counts"], pressure[::-1])
+    _write_csv(
+        tmp_path / "imu.csv", ["t_s", "module", "ax", "ay", "az", "gx", "gy", "gz"], np.vstack(imu)
+    )
+    # Column order is free and extra columns are ignored.
+    mag = np.vstack(mag)
+    _write_csv(
+        tmp_path / "mag.csv",
+        ["module", "t_s", "mx", "my", "mz", "temp"],
+        np.column_stack([mag[:, 1], mag[:, 0], mag[:, 2:], mag[:, 0] * 0]),
+    )
+    angle = np.column_stack([record.camera_t_s + T0, np.rad2deg(record.camera_yaw_rad)])
+    _write_csv(tmp_path / "angle.csv", ["t_s", "yaw_deg"], angle)
+    back = import_csv_run(tmp_path, meta={"object": {"name": "cyl65", "diameter_m": 0.065}})
+    _assert_same_run(back, record, atol=1e-6)
+    assert back.meta["t0_s"] == pytest.approx(T0 + _earliest(record))
+    assert back.meta["config"]["importer"] == "csv"
+    _assert_same_run(read_run(write_run(tmp_path / "run.npz", back)), record, atol=1e-6)
+
+
+def test_csv_missing_column(tmp_path, record):
+    _write_csv(tmp_path / "pressure.csv", ["t_s", "module", "pressure"], np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"pressure\.csv: missing column 'counts'"):
+        import_csv_run(tmp_path)
+
+
+def _stamp(types, t):
+    sec = int(np.floor(t))
+    return types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
+
+
+def _write_bag(path, record, ros=2):
+    """A bag with a FluidPressure (module 0) or Float32 counts topic, Imu, MagneticField
+    (tesla) and a Float64 camera angle; ROS 2 (sqlite3) or ROS 1 (``.bag``)."""
+    store = get_typestore(Stores.ROS2_HUMBLE if ros == 2 else Stores.ROS1_NOETIC)
+    types = store.types
+    Vector3, Quaternion = types["geometry_msgs/msg/Vector3"], types["geometry_msgs/msg/Quaternion"]
+
+    def header(t, frame):
+        stamp = _stamp(types, t)
+        if ros == 1:
+            return types["std_msgs/msg/Header"](0, stamp, frame)
+        return types["std_msgs/msg/Header"](stamp, frame)
+
+    messages = []  # (topic, msgtype, time, message)
+    for i, m in enumerate(record.modules):
+        for t, c in zip(m.baro_t_s + T0, m.baro_counts, strict=True):
+            if i == 0:  # FluidPressure in Pa
+                pa = 1000 * (50 + c * 65 / 1023)
+                msg = types["sensor_msgs/msg/FluidPressure"](header(t, "m0"), pa, 0.0)
+                messages.append(("/m0/pressure", "sensor_msgs/msg/FluidPressure", t, msg))
+            else:  # raw counts as Float32
+                msg = types["std_msgs/msg/Float32"](float(c))
+                messages.append((f"/m{i}/counts", "std_msgs/msg/Float32", t, msg))
+        for t, a, g, b in zip(m.marg_t_s + T0, m.acc_m_s2, m.gyro_rad_s, m.mag_gauss, strict=True):
+            h, cov = header(t, f"m{i}"), np.zeros(9)
+            q = Quaternion(0.0, 0.0, 0.0, 1.0)
+            imu = types["sensor_msgs/msg/Imu"](h, q, cov, Vector3(*g), cov, Vector3(*a), cov)
+            mag = types["sensor_msgs/msg/MagneticField"](h, Vector3(*(b / GAUSS_PER_TESLA)), cov)
+            messages.append((f"/m{i}/imu", "sensor_msgs/msg/Imu", t, imu))
+            messages.append((f"/m{i}/mag", "sensor_msgs/msg/MagneticField", t, mag))
+    for t, yaw in zip(record.camera_t_s + T0, record.camera_yaw_rad, strict=True):
+        msg = types["std_msgs/msg/Float64"](float(yaw))
+        messages.append(("/camera/yaw", "std_msgs/msg/Float64", t, msg))
+    messages.sort(key=lambda x: x[2])
+    writer = Writer(path, version=9) if ros == 2 else Writer1(path)
+    serialize = store.serialize_cdr if ros == 2 else store.serialize_ros1
+    with writer:
+        connections = {}
+        for topic, msgtype, _, _ in messages:
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=store)
+        for topic, msgtype, t, msg in messages:
+            writer.write(connections[topic], int(round(t * 1e9)), serialize(msg, msgtype))
+
+
+TOPICS = BagTopics(
+    pressure=("/m0/pressure", "/m1/counts"),
+    imu=("/m0/imu", "/m1/imu"),
+    mag=("/m0/mag", "/m1/mag"),
+    angle="/camera/yaw",
+)
+
+
+@pytest.mark.parametrize("ros, name", [(2, "bag"), (1, "run.bag")])
+def test_bag_round_trip(tmp_path, record, ros, name):
+    for m in record.modules:  # integer ADC codes, as the MPL115A2 gives
+        m.baro_counts = np.round(m.baro_counts)
+    _write_bag(tmp_path / name, record, ros)
+    back = import_bag_run(tmp_path / name, TOPICS, meta={"run_index": 3})
+    _assert_same_run(back, record, atol=2e-6)
+    assert back.meta["run_index"] == 3 and back.meta["config"]["importer"] == "rosbags"
+    _assert_same_run(read_run(write_run(tmp_path / "run.npz", back)), record, atol=2e-6)
+
+
+def test_bag_errors(tmp_path, record):
+    _write_bag(tmp_path / "bag", record)
+    missing = BagTopics(("/m0/pressure",), ("/m0/imu",), ("/m0/mag",), "/camera/angle")
+    with pytest.raises(ValueError, match="topic /camera/angle not in the bag"):
+        import_bag_run(tmp_path / "bag", missing)
+    wrong = BagTopics(("/m1/imu",), ("/m0/imu",), ("/m0/mag",), "/camera/yaw")
+    with pytest.raises(ValueError, match="pressure topic /m1/imu has type sensor_msgs/msg/Imu"):
+        import_bag_run(tmp_path / "bag", wrong)
+    with pytest.raises(ValueError, match="names topic /m0/imu for more than one stream"):
+        BagTopics(("/m0/imu",), ("/m0/imu",), ("/m0/mag",), "/camera/yaw")
+    with pytest.raises(ValueError, match="one pressure, imu and mag topic per module"):
+        BagTopics(("/a",), (), ("/c",), "/d")
+
+
+def test_mpl115a2_transfer_function():
+    np.testing.assert_allclose(kpa_to_counts(np.array([50.0, 115.0])), [0.0, 1023.0])
