@@ -46,6 +46,9 @@ def write_atomically(path: str | Path, data: str | bytes) -> Path:
     try:
         with os.fdopen(fd, mode) as f:
             f.write(data)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual mode
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -112,6 +115,21 @@ def build_driven_diagram(scenario: Scenario, *, meshcat: Meshcat | None = None, 
     return diagram, scene
 
 
+def frame_camera(meshcat: Meshcat, scene: Scene) -> None:
+    """Point the viewer's camera at the scene's object (or the first module)."""
+    plant = scene.plant
+    context = plant.CreateDefaultContext()
+    if scene.scenario.object_model:
+        instance = scene.instances[scene.scenario.object_model]
+        body = plant.get_body(plant.GetBodyIndices(instance)[0])
+    elif scene.modules:
+        body = plant.GetBodyByName(scene.modules[0].skin_body_name, scene.modules[0].instance)
+    else:
+        return
+    p_WT = plant.EvalBodyPoseInWorld(context, body).translation()
+    meshcat.SetCameraPose(p_WT + np.array([0.30, -0.35, 0.22]), p_WT)
+
+
 def diagram_svg(diagram: Diagram, max_depth: int = 2) -> str:
     """The Diagram's Graphviz picture as SVG text (needs Graphviz's ``dot``)."""
     dot = shutil.which("dot")
@@ -136,6 +154,7 @@ def simulate(scenario: Scenario, *, duration_s: float | None = None, seed: int =
         write_atomically(svg, diagram_svg(diagram))
     simulator = Simulator(diagram)
     if meshcat is not None:
+        frame_camera(meshcat, scene)
         meshcat.StartRecording(frames_per_second=30.0, set_visualizations_while_recording=False)
     simulator.Initialize()
     chunk = min(0.1, duration)

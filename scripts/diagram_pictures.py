@@ -1,0 +1,13 @@
+"""Write docs/diagrams/<scene>.svg: the Graphviz picture of each scene's Diagram."""
+
+from drake_tacto import DIAGRAMS_DIR, PACKAGE_ROOT
+from drake_tacto.builder import build_scene
+from drake_tacto.scene import load_scenario
+from drake_tacto.simulate import diagram_svg, write_atomically
+
+if __name__ == "__main__":
+    out = PACKAGE_ROOT / "docs" / "diagrams"
+    for name in ("arm_cuboid", "gripper_cylinder", "module_press"):
+        scene = build_scene(load_scenario(DIAGRAMS_DIR / f"{name}.yaml"))
+        write_atomically(out / f"{name}.svg", diagram_svg(scene.diagram, max_depth=1))
+        print(f"wrote {out / f'{name}.svg'}")
