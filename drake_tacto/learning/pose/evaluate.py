@@ -335,6 +335,13 @@ class SweepResult:
     files: list[Path]
 
 
+def _resolve(config: EvalConfig | None, profile: str, device: str) -> tuple[EvalConfig, str, str]:
+    """The configuration (an explicit one makes the profile ``"custom"``) and the device."""
+    if config is not None:
+        profile = "custom"
+    return config or EvalConfig.profile(profile), profile, str(resolve_device(device))
+
+
 def _provenance(dataset_dir: Path, runs: Sequence[AlignedRun], **extra: Any) -> dict[str, Any]:
     return {
         "dataset_dir": str(dataset_dir),
@@ -396,11 +403,7 @@ def run_window_sweep(
     ``config`` overrides the named ``profile``.
     """
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
-    if config is None:
-        config = EvalConfig.profile(profile)
-    else:
-        profile = "custom"
-    device = str(resolve_device(device))
+    config, profile, device = _resolve(config, profile, device)
     runs = load_runs(dataset_dir, config)
     out_dir.mkdir(parents=True, exist_ok=True)
     meta = _provenance(dataset_dir, runs, profile=profile, device=device, seed=seed)
@@ -479,11 +482,7 @@ def train_model(
 
     Sizes and optimiser settings come from ``config`` (default: the named ``profile``).
     """
-    if config is None:
-        config = EvalConfig.profile(profile)
-    else:
-        profile = "custom"
-    device = str(resolve_device(device))
+    config, profile, device = _resolve(config, profile, device)
     runs = load_runs(dataset_dir, config)
     windows = windows_for(runs, window, config)
     fold = rolling_folds(windows, config.n_splits)[-1]
