@@ -9,7 +9,9 @@ from drake_tacto.scene import SceneError, load_scenario
 
 #: Experiment modules that add their subcommands: each has ``register(subparsers)`` adding
 #: one parser (``pose``, ``grasp``, ``extract``) whose sub-subcommands set ``func``.
-EXPERIMENT_CLIS: tuple[str, ...] = ()
+EXPERIMENT_CLIS: tuple[str, ...] = (
+    "drake_tacto.learning.pose.cli",
+)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:

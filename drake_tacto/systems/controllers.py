@@ -24,10 +24,11 @@ from pydrake.multibody.tree import (
     SpatialInertia,
     UnitInertia,
 )
-from pydrake.systems.framework import DiagramBuilder, InputPort, OutputPort
+from pydrake.systems.framework import Context, DiagramBuilder, InputPort, LeafSystem, OutputPort
 from pydrake.systems.primitives import MatrixGain, Multiplexer, Saturation
 
 from drake_tacto.scene import OperatorConfig, UnderactuatedGripperConfig
+from drake_tacto.systems.blocks import BlockLayout
 
 ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4")
 JAW_JOINTS = ("gripper_left_joint", "gripper_right_joint")
@@ -133,3 +134,66 @@ def add_operator_command(builder: DiagramBuilder, plant: MultibodyPlant,
     to_state = builder.AddNamedSystem("operator.desired_state", MatrixGain(np.array([[1.0], [0.0]])))
     builder.Connect(to_state.get_output_port(), plant.get_desired_state_input_port(hand_instance))
     return to_state.get_input_port()
+
+
+class PressureGraspController(LeafSystem):
+    """Grasp-force control of the underactuated gripper on module pressure.
+
+    .. pydrake_system::
+
+        name: PressureGraspController
+        input_ports:
+        - baro_samples
+        output_ports:
+        - tension_N
+
+    From ``close_time_s`` each finger's tendon tension [N] follows an integral law on the
+    mean pressure rise [kPa] of that finger's modules over their baselines (the mean reading
+    before ``close_time_s``): tension grows until the rise reaches ``target_rise_kPa`` and
+    then holds the grasp force there (the thesis used a fuzzy controller on pressure and
+    micro-vibration; an integral pressure loop gives the same stable grasp). One update per
+    sensor period.
+    """
+
+    def __init__(self, *, baro_layout: BlockLayout, fingers: list[int], update_period_s: float,
+                 close_time_s: float = 0.2, target_rise_kPa: float = 3.0,
+                 gain_N_per_kPa_s: float = 40.0, approach_rate_N_s: float = 20.0,
+                 tension_limit_N: float = 40.0) -> None:
+        super().__init__()
+        if len(fingers) != baro_layout.n_modules:
+            raise ValueError("fingers needs one finger index (0 or 1) per module")
+        self._layout = baro_layout
+        self._fingers = np.asarray(fingers)
+        self._close, self._target = close_time_s, target_rise_kPa
+        self._gain, self._approach = gain_N_per_kPa_s, approach_rate_N_s
+        self._limit, self._dt = tension_limit_N, update_period_s
+        n = baro_layout.n_modules
+        self.DeclareVectorInputPort("baro_samples", baro_layout.size)
+        # State: tension (2), baseline sum (n), baseline count (n).
+        self._state = self.DeclareDiscreteState(np.zeros(2 + 2 * n))
+        self.DeclarePeriodicDiscreteUpdateEvent(update_period_s, 0.0, self._update)
+        self.DeclareVectorOutputPort(
+            "tension_N", 2, lambda c, o: o.SetFromVector(c.get_discrete_state(0).value()[:2]),
+            prerequisites_of_calc={self.discrete_state_ticket(self._state)})
+
+    def _update(self, context: Context, discrete_state: object) -> None:
+        x = context.get_discrete_state(self._state).value().copy()
+        n = self._layout.n_modules
+        counts, data = self._layout.unpack(self.get_input_port(0).Eval(context))
+        kpa = np.array([data[m, : counts[m], 2].mean() if counts[m] else np.nan
+                        for m in range(n)])
+        base_sum, base_n = x[2:2 + n], x[2 + n:]
+        if context.get_time() < self._close:
+            ok = np.isfinite(kpa)
+            base_sum[ok] += kpa[ok]
+            base_n[ok] += 1
+        else:
+            rise = kpa - base_sum / np.maximum(base_n, 1)
+            for finger in (0, 1):
+                r = rise[self._fingers == finger]
+                r = r[np.isfinite(r)]
+                err = self._target - (r.mean() if r.size else 0.0)
+                # Fast approach while nothing touches, integral control once in contact.
+                step = self._approach if err > 0.8 * self._target else self._gain * err
+                x[finger] = np.clip(x[finger] + step * self._dt, 0.0, self._limit)
+        discrete_state.get_mutable_vector(self._state).SetFromVector(x)

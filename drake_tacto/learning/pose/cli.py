@@ -1,0 +1,111 @@
+"""``drake-tacto pose``: dataset generation, training, evaluation, import of real recordings."""
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _dataset(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.pose.generate import PROFILES, GenerateConfig, generate_dataset
+
+    config = GenerateConfig(**PROFILES[args.profile])
+    if args.runs is not None:
+        config.runs_per_object = args.runs
+    if args.frames is not None:
+        config.frames = args.frames
+    if args.objects:
+        config.objects = args.objects
+    paths = generate_dataset(args.out, seed=args.seed, config=config)
+    print(f"wrote {len(paths)} runs to {args.out}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.pose.evaluate import train_model
+
+    report = train_model(args.dataset, args.out, kind=args.model, window=args.window,
+                         profile=args.profile, device=args.device, seed=args.seed)
+    m = report.metrics
+    print(f"wrote {report.model_path}: validation MAE {m['mae']:.4f} rad, "
+          f"R² {m['r2']:.3f} ({report.n_train} training, {report.n_val} validation windows)")
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.pose.evaluate import evaluate_model, run_window_sweep
+
+    if args.model is not None:
+        result = evaluate_model(args.model, args.dataset, args.out)
+        print(json.dumps(result.metrics, indent=2))
+        return 0
+    result = run_window_sweep(args.dataset, args.out, profile=args.profile, device=args.device,
+                              seed=args.seed)
+    for path in getattr(result, "files", []):
+        print(f"wrote {path}")
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.pose.dataset import write_run
+    from drake_tacto.learning.pose.importer import BagTopics, import_bag_run, import_csv_run
+
+    meta = {"object": {"name": args.object, "diameter_m": args.diameter_m},
+            "run_index": args.run_index}
+    if args.source.is_dir() and not (args.source / "metadata.yaml").exists() \
+            and not list(args.source.glob("*.db3")) and not list(args.source.glob("*.mcap")):
+        record = import_csv_run(args.source, meta=meta)
+    else:
+        topics = BagTopics(pressure=tuple(args.pressure), imu=tuple(args.imu),
+                           mag=tuple(args.mag), angle=args.angle,
+                           angle_in_degrees=args.angle_in_degrees)
+        record = import_bag_run(args.source, topics, meta=meta)
+    print(f"wrote {write_run(args.out, record)}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``pose`` command and its subcommands to the ``drake-tacto`` parser."""
+    pose = sub.add_parser("pose", help="in-hand yaw estimation (thesis chapter 2)")
+    cmds = pose.add_subparsers(dest="pose_command", required=True)
+
+    p = cmds.add_parser("dataset", help="simulate the chapter 2 rig and log runs")
+    p.add_argument("--out", type=Path, default=Path("runs/pose/dataset"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--profile", choices=["quick", "full"], default="quick",
+                   help="quick: 2 runs x 150 frames per object; full: the thesis' 5 x 900")
+    p.add_argument("--runs", type=int, default=None, help="runs per object")
+    p.add_argument("--frames", type=int, default=None, help="camera frames per run")
+    p.add_argument("--objects", nargs="*", default=None,
+                   help="cylinder_57 cylinder_65 cylinder_80 (default: all)")
+    p.set_defaults(func=_dataset)
+
+    for name, func, text in (("train", _train, "train one model and save it (safetensors)"),
+                             ("evaluate", _evaluate, "cross-validated window sweep, tables, "
+                              "plots; or score a saved --model")):
+        p = cmds.add_parser(name, help=text)
+        p.add_argument("dataset", type=Path, help="directory of run files (.npz)")
+        p.add_argument("--profile", choices=["quick", "full"], default="quick")
+        p.add_argument("--device", default="auto", help="cpu, cuda or auto")
+        p.add_argument("--seed", type=int, default=0)
+        if name == "train":
+            p.add_argument("--model", choices=["lstm", "gru", "ridge", "linear"],
+                           default="lstm")
+            p.add_argument("--window", type=int, default=40)
+            p.add_argument("--out", type=Path, default=Path("runs/pose/model.safetensors"))
+        else:
+            p.add_argument("--model", type=Path, default=None, help="a saved model to score")
+            p.add_argument("--out", type=Path, default=Path("runs/pose/results"))
+        p.set_defaults(func=func)
+
+    p = cmds.add_parser("import", help="a real recording (CSV directory or ROS bag) → run file")
+    p.add_argument("source", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--object", default="unknown")
+    p.add_argument("--diameter-m", dest="diameter_m", type=float, default=None)
+    p.add_argument("--run-index", type=int, default=0)
+    p.add_argument("--pressure", nargs="*", default=[], help="bag pressure topics, per module")
+    p.add_argument("--imu", nargs="*", default=[], help="bag IMU topics, per module")
+    p.add_argument("--mag", nargs="*", default=[], help="bag magnetic-field topics, per module")
+    p.add_argument("--angle", default="/camera/angle", help="bag camera-angle topic")
+    p.add_argument("--angle-in-degrees", action="store_true")
+    p.set_defaults(func=_import)

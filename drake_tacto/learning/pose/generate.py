@@ -1,0 +1,224 @@
+"""Simulated yaw dataset: the chapter 2 rig in Drake, logged as the real rig's listener did.
+
+For every object (57, 65, 80 mm cylinders) and run: the underactuated gripper closes on the
+cylinder under pressure feedback (:class:`PressureGraspController`) into a stable grasp;
+then an "operator" turns the held object clockwise and counter-clockwise with human-like,
+inconsistent moves (random amplitudes, durations, pauses and tremor, from the run's seed).
+Logged, each on its own clock: every module's barometer (~400 Hz) and MARG (~970 Hz)
+sample, and a top-view camera (~30 Hz) whose label is the angle of the line through the two
+markers on the object's top, measured clockwise from the camera x axis (90° at rest), with
+marker-detection noise.
+
+Why the yaw is observable: the sensors never see the object's pose. Turning the held
+cylinder drags the skins through friction (shear and twist of the compliant structures,
+which tilt the MARG chips, changing what their accelerometers and magnetometers read),
+shifts the object between the fingers (the underactuated phalanges re-settle, changing the
+modules' pressures and orientations), and the moves themselves show as gyroscope and
+micro-vibration transients. These responses depend on where the object has been turned to
+and on how it got there, which is what the windowed models learn.
+"""
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import LogVectorOutput, TrajectorySource
+from pydrake.trajectories import PiecewisePolynomial
+from tqdm import tqdm
+
+from drake_tacto import DIAGRAMS_DIR
+from drake_tacto.builder import build_scene
+from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, write_run
+from drake_tacto.scene import Scenario, load_scenario
+from drake_tacto.systems.controllers import PressureGraspController
+from drake_tacto.systems.logger import SampleLogger
+
+OBJECTS: dict[str, float] = {"cylinder_57": 0.057, "cylinder_65": 0.065, "cylinder_80": 0.080}
+
+
+@dataclass
+class OperatorConfig:
+    """The operator's randomised yaw moves about the grasped object's axis."""
+
+    amplitude_rad: float = 0.35
+    """Largest turn away from the rest angle [rad] (the thesis' labels spread ±0.3–0.4)."""
+    move_s: list[float] = field(default_factory=lambda: [0.8, 2.5])
+    """Range of one move's duration [s]."""
+    pause_s: list[float] = field(default_factory=lambda: [0.1, 1.2])
+    """Range of the pauses between moves [s]."""
+    tremor_rad: float = 0.01
+    """Amplitude of the hand's tremor [rad]."""
+    tremor_hz: list[float] = field(default_factory=lambda: [3.0, 7.0])
+    """Range of the tremor frequency [Hz]."""
+
+
+@dataclass
+class CameraConfig:
+    """Top-view camera that tracks the two markers."""
+
+    rate_hz: float = 29.95
+    """Frame rate [Hz] (the thesis' table)."""
+    jitter_s: float = 0.003
+    """Uniform half-width of the frame-time jitter [s]."""
+    marker_noise_m: float = 0.0004
+    """Std of each marker's detected position in the image plane [m]."""
+
+
+@dataclass
+class GraspConfig:
+    """Pressure-feedback grasp before the operator starts."""
+
+    close_time_s: float = 0.2
+    target_rise_kPa: float = 3.0
+    settle_s: float = 1.5
+    """Time from the start to the first camera frame [s]: close and settle."""
+
+
+@dataclass
+class GenerateConfig:
+    """What ``drake-tacto pose dataset`` simulates."""
+
+    scene: str = "gripper_cylinder.yaml"
+    objects: list[str] = field(default_factory=lambda: list(OBJECTS))
+    runs_per_object: int = 5
+    frames: int = 900
+    """Camera frames per run (900 at 30 Hz: 30 s, the thesis' runs)."""
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+
+
+PROFILES: dict[str, dict[str, int]] = {
+    "quick": {"runs_per_object": 2, "frames": 150},
+    "full": {"runs_per_object": 5, "frames": 900},
+}
+
+
+def operator_profile(rng: np.random.Generator, config: OperatorConfig, start_s: float,
+                     end_s: float) -> PiecewisePolynomial:
+    """Commanded yaw offset [rad] over time: pauses, smooth moves of random size and pace."""
+    t_knots, y_knots = [0.0, start_s], [0.0, 0.0]
+    t, yaw = start_s, 0.0
+    while t < end_s:
+        pause = rng.uniform(*config.pause_s)
+        t += pause
+        t_knots.append(t)
+        y_knots.append(yaw)
+        duration = rng.uniform(*config.move_s)
+        target = rng.uniform(-config.amplitude_rad, config.amplitude_rad)
+        # A move with uneven speed: a smoothstep through a randomly placed midpoint.
+        mid_frac = rng.uniform(0.3, 0.7)
+        for s in np.linspace(0.0, 1.0, 12)[1:]:
+            warped = s ** (math.log(0.5) / math.log(mid_frac))
+            t_knots.append(t + s * duration)
+            y_knots.append(yaw + (target - yaw) * (3 * warped**2 - 2 * warped**3))
+        t += duration
+        yaw = target
+    times = np.asarray(t_knots)
+    values = np.asarray(y_knots)
+    f = rng.uniform(*config.tremor_hz)
+    phase = rng.uniform(0, 2 * math.pi)
+    grid = np.arange(0.0, times[-1] + 0.02, 0.02)
+    base = np.interp(grid, times, values)
+    tremor = config.tremor_rad * np.sin(2 * math.pi * f * grid + phase) * (grid > start_s)
+    return PiecewisePolynomial.FirstOrderHold(grid, (base + tremor)[None, :])
+
+
+def camera_labels(rng: np.random.Generator, config: CameraConfig, t_frames: np.ndarray,
+                  log_t: np.ndarray, log_q: np.ndarray, marker_offset_m: float) -> np.ndarray:
+    """Top-view angle [rad] of the marker line at each frame time, clockwise from camera x.
+
+    The camera looks down the world z axis with its image x axis along world y, so a body
+    x axis along world x reads 90°; turning the object clockwise (seen from above) raises it.
+    """
+    q = np.stack([np.interp(t_frames, log_t, log_q[i]) for i in range(4)])
+    q /= np.linalg.norm(q, axis=0)
+    w, x, y, z = q
+    # Body x axis in W (first column of R_WB), projected on the image plane (x_W, y_W).
+    ex = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z)])
+    a = -marker_offset_m * ex + rng.normal(0.0, config.marker_noise_m, (2, len(t_frames)))
+    b = marker_offset_m * ex + rng.normal(0.0, config.marker_noise_m, (2, len(t_frames)))
+    d = b - a
+    return np.arctan2(d[0], d[1])
+
+
+def _object_scenario(config: GenerateConfig, object_name: str) -> Scenario:
+    scenario = load_scenario(DIAGRAMS_DIR / config.scene)
+    for d in scenario.directives:
+        if d.add_model and d.add_model.name == scenario.object_model:
+            d.add_model.file = f"package://drake_tacto/sdf/{object_name}.sdf"
+    return scenario
+
+
+def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed: int,
+                 ) -> RunRecord:
+    """One run: grasp, operator moves, logs; deterministic in ``seed``."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, run_index, 0x5EED]))
+    scenario = _object_scenario(config, object_name)
+    duration = config.grasp.settle_s + config.frames / config.camera.rate_hz + 0.1
+    builder = DiagramBuilder()
+    scene = build_scene(scenario, seed=int(rng.integers(2**31)))
+    inner = builder.AddNamedSystem("scene", scene.diagram)
+    profile = builder.AddNamedSystem("operator_profile", TrajectorySource(
+        operator_profile(rng, config.operator, config.grasp.settle_s, duration)))
+    builder.Connect(profile.get_output_port(), inner.GetInputPort("operator.yaw_rad"))
+    bank = scene.sensors
+    fingers = [0 if name.startswith("module_left") else 1 for name in scenario.modules]
+    grasp = builder.AddNamedSystem("grasp_controller", PressureGraspController(
+        baro_layout=bank.baro_layout, fingers=fingers, update_period_s=bank.update_period_s,
+        close_time_s=config.grasp.close_time_s, target_rise_kPa=config.grasp.target_rise_kPa,
+        tension_limit_N=scenario.underactuated_gripper.tension_limit_N))
+    builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port())
+    builder.Connect(grasp.get_output_port(), inner.GetInputPort("gripper.tension_N"))
+    logger = SampleLogger.AddToBuilder(builder, inner.GetOutputPort("marg_samples"),
+                                       inner.GetOutputPort("baro_samples"), sensors=bank)
+    pose_log = LogVectorOutput(inner.GetOutputPort("object.state"), builder, 0.002)
+    diagram = builder.Build()
+    simulator = Simulator(diagram)
+    simulator.Initialize()
+    simulator.AdvanceTo(duration)
+
+    cam = config.camera
+    period = 1.0 / cam.rate_hz
+    k = np.arange(config.frames)
+    t_frames = (config.grasp.settle_s + k * period
+                + rng.uniform(-cam.jitter_s, cam.jitter_s, config.frames))
+    log = pose_log.FindLog(simulator.get_context())
+    marker = 0.6 * OBJECTS.get(object_name, 0.065) / 2
+    yaw = camera_labels(rng, cam, t_frames, log.sample_times(), log.data()[:4], marker)
+
+    t0 = config.grasp.settle_s - 0.25  # the listener starts just before the first frame
+    modules = []
+    for m in range(len(scenario.modules)):
+        marg, baro = logger.marg_array(m), logger.baro_array(m)
+        marg, baro = marg[marg[:, 0] >= t0], baro[baro[:, 0] >= t0]
+        modules.append(ModuleStreams(
+            baro_t_s=baro[:, 0], baro_counts=baro[:, 1], marg_t_s=marg[:, 0],
+            acc_m_s2=marg[:, 1:4], gyro_rad_s=marg[:, 4:7], mag_gauss=marg[:, 7:10]))
+    meta = {
+        "n_modules": len(modules), "source": "sim", "seed": int(seed), "run_index": run_index,
+        "object": {"name": object_name, "diameter_m": OBJECTS.get(object_name)},
+        "modules": list(scenario.modules),
+        "config": json.loads(json.dumps(asdict(config))),
+    }
+    return RunRecord(camera_t_s=t_frames, camera_yaw_rad=yaw, modules=modules, meta=meta)
+
+
+def generate_dataset(out_dir: str | Path, *, seed: int = 0, config: GenerateConfig | None = None,
+                     progress: bool = True) -> list[Path]:
+    """Simulate every object × run and write one run file each into ``out_dir``."""
+    config = config or GenerateConfig()
+    for name in config.objects:
+        if name not in OBJECTS:
+            raise ValueError(f"unknown object {name!r}; known: {sorted(OBJECTS)}")
+    out = Path(out_dir)
+    jobs = [(name, r) for name in config.objects for r in range(config.runs_per_object)]
+    paths = []
+    for i, (name, r) in enumerate(tqdm(jobs, desc="runs", unit="run", disable=not progress)):
+        record = simulate_run(config, name, i, seed)
+        paths.append(write_run(out / f"{i:03d}_{name}_run{r}.npz", record))
+    return paths
