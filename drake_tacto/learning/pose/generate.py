@@ -161,7 +161,8 @@ def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed:
     scenario = _object_scenario(config, object_name)
     duration = config.grasp.settle_s + config.frames / config.camera.rate_hz + 0.1
     builder = DiagramBuilder()
-    scene = build_scene(scenario, seed=int(rng.integers(2**31)))
+    sensor_seed = int(rng.integers(2**31))
+    scene = build_scene(scenario, seed=sensor_seed)
     inner = builder.AddNamedSystem("scene", scene.diagram)
     profile = builder.AddNamedSystem("operator_profile", TrajectorySource(
         operator_profile(rng, config.operator, config.grasp.settle_s, duration)))
@@ -201,6 +202,7 @@ def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed:
             acc_m_s2=marg[:, 1:4], gyro_rad_s=marg[:, 4:7], mag_gauss=marg[:, 7:10]))
     meta = {
         "n_modules": len(modules), "source": "sim", "seed": int(seed), "run_index": run_index,
+        "sensor_seed": sensor_seed,
         "object": {"name": object_name, "diameter_m": OBJECTS.get(object_name)},
         "modules": list(scenario.modules),
         "config": json.loads(json.dumps(asdict(config))),
@@ -216,6 +218,7 @@ def generate_dataset(out_dir: str | Path, *, seed: int = 0, config: GenerateConf
         if name not in OBJECTS:
             raise ValueError(f"unknown object {name!r}; known: {sorted(OBJECTS)}")
     out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     jobs = [(name, r) for name in config.objects for r in range(config.runs_per_object)]
     paths = []
     for i, (name, r) in enumerate(tqdm(jobs, desc="runs", unit="run", disable=not progress)):

@@ -1,0 +1,67 @@
+"""The simulated chapter 2 rig: grasp under pressure feedback, operator moves, logged streams."""
+
+import numpy as np
+import pytest
+
+from drake_tacto.learning.pose.align import align_run
+from drake_tacto.learning.pose.dataset import read_run, write_run
+from drake_tacto.learning.pose.generate import GenerateConfig, operator_profile, simulate_run
+from drake_tacto.systems.tactile import TactileConfig, draw_module_params
+
+
+@pytest.fixture(scope="module")
+def record():
+    config = GenerateConfig(frames=75)
+    return simulate_run(config, "cylinder_57", 0, seed=4)
+
+
+def test_run_has_the_rigs_streams_and_rates(record, tmp_path):
+    assert record.n_modules == 4
+    t = record.camera_t_s
+    assert len(t) == 75 and 1 / np.diff(t).mean() == pytest.approx(29.95, rel=0.02)
+    for m in record.modules:
+        span = m.marg_t_s[-1] - m.marg_t_s[0]
+        assert len(m.marg_t_s) / span == pytest.approx(970, rel=0.1)
+        assert len(m.baro_t_s) / span == pytest.approx(400, rel=0.1)
+    # Round trip through the documented file format, with its validation.
+    path = write_run(tmp_path / "run.npz", record)
+    again = read_run(path)
+    np.testing.assert_array_equal(again.camera_yaw_rad, record.camera_yaw_rad)
+    assert again.meta["seed"] == 4 and again.meta["object"]["diameter_m"] == 0.057
+    report = align_run(again, "run").report
+    assert report.mean_label_offset_s < 0.003  # the thesis: within 3 ms
+
+
+def test_pressure_feedback_grasp_loads_both_fingers(record):
+    config = TactileConfig()
+    lo, hi = config.barometer.range_kPa
+    kpa_per_count = (hi - lo) / (2**config.barometer.bits - 1)
+    baselines = draw_module_params(config, 4, record.meta["sensor_seed"]).baro_baseline
+    target = GenerateConfig().grasp.target_rise_kPa
+    names = record.meta["modules"]
+    for finger in ("left", "right"):
+        rises = [lo + np.median(m.baro_counts) * kpa_per_count - b
+                 for m, n, b in zip(record.modules, names, baselines, strict=True)
+                 if n.startswith(f"module_{finger}")]
+        assert np.mean(rises) == pytest.approx(target, abs=0.5), (finger, rises)
+
+
+def test_labels_start_at_rest_and_follow_the_operator(record):
+    yaw = record.camera_yaw_rad
+    assert abs(np.median(yaw[:5]) - np.pi / 2) < 0.05, "90 degrees at rest"
+    assert np.ptp(yaw) > 0.03, "the operator turned the object"
+
+
+def test_operator_profile_is_seeded_and_bounded():
+    from drake_tacto.learning.pose.generate import OperatorConfig
+
+    cfg = OperatorConfig()
+    a = operator_profile(np.random.default_rng(1), cfg, 1.0, 20.0)
+    b = operator_profile(np.random.default_rng(1), cfg, 1.0, 20.0)
+    c = operator_profile(np.random.default_rng(2), cfg, 1.0, 20.0)
+    t = np.linspace(0, 20, 400)
+    ya = np.array([a.value(x)[0, 0] for x in t])
+    np.testing.assert_array_equal(ya, [b.value(x)[0, 0] for x in t])
+    assert not np.allclose(ya, [c.value(x)[0, 0] for x in t])
+    assert np.all(ya[t < 1.0] == 0.0)
+    assert np.abs(ya).max() <= cfg.amplitude_rad + cfg.tremor_rad + 1e-9
