@@ -11,6 +11,7 @@ from drake_tacto.scene import SceneError, load_scenario
 #: one parser (``pose``, ``grasp``, ``extract``) whose sub-subcommands set ``func``.
 EXPERIMENT_CLIS: tuple[str, ...] = (
     "drake_tacto.learning.pose.cli",
+    "drake_tacto.learning.grasp_cli",
 )
 
 

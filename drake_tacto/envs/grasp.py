@@ -533,6 +533,34 @@ def object_judge(systems: GraspSystems, root_context: Context) -> tuple[np.ndarr
     return np.asarray(state[4:7], dtype=float), tilt, ee_z
 
 
+def run_attempt(systems: GraspSystems, simulator: Simulator, config: GraspConfig,
+                attempts_done: int, z0_m: float) -> tuple[SimulatorStatus, dict[str, Any]]:
+    """Simulates attempt number ``attempts_done`` (from 0) and judges it.
+
+    The environment's judgement (true object state) is made at the end of the lift and
+    at the end of the hold: lifted and held, knocked over. Returns the simulator status
+    and the attempt's record (outcome, terminal reason, observation, judgement values).
+    """
+    c, context = config, simulator.get_mutable_context()
+    t_end = c.settle_s + (attempts_done + 1) * c.attempt_s
+    simulator.AdvanceTo(t_end - c.hold_s)
+    p_lift, _, ee_lift = object_judge(systems, context)
+    status = simulator.AdvanceTo(t_end)
+    p_end, tilt, ee_end = object_judge(systems, context)
+    rise = p_end[2] - z0_m
+    slip = (ee_end - p_end[2]) - (ee_lift - p_lift[2])
+    held = bool(rise >= c.lift_min_m and slip < c.slip_max_m)
+    obs = np.asarray(systems.diagram.GetOutputPort("observation").Eval(context), dtype=float)
+    outcome = classify_attempt(obs, held, systems.sequencer.guard_stopped(context), c)
+    return status, {
+        "outcome": outcome, "terminal": terminal_reason(obs, outcome, tilt > np.pi / 4, c),
+        "lifted_and_held": held, "object_rise_m": float(rise), "object_slip_m": float(slip),
+        "object_tilt_rad": tilt, "attempts": attempts_done + 1,
+        "object_offset_m": float(p_end[1] - systems.sequencer.y_target(context)),
+        "guard_stopped": systems.sequencer.guard_stopped(context),
+    }
+
+
 class GraspApproachTask(Task):
     """The chapter 3 task on :class:`~drake_tacto.envs.adapter.DrakeTaskEnv` (see module)."""
 
@@ -566,26 +594,10 @@ class GraspApproachTask(Task):
 
     def advance(self, simulator: Simulator, context: Context, action: Any,
                 time_step_s: float) -> SimulatorStatus:
-        """One attempt; judges lift and slip at the end of the lift and of the hold."""
-        c = self.config
-        t_end = c.settle_s + (self._last["attempts"] + 1) * c.attempt_s
-        simulator.AdvanceTo(t_end - c.hold_s)
-        p_lift, _, ee_lift = object_judge(self.systems, context)
-        status = simulator.AdvanceTo(t_end)
-        p_end, tilt, ee_end = object_judge(self.systems, context)
-        rise = p_end[2] - self._episode["z0_m"]
-        slip = (ee_end - p_end[2]) - (ee_lift - p_lift[2])
-        self._last = {
-            "lifted_and_held": bool(rise >= c.lift_min_m and slip < c.slip_max_m),
-            "object_rise_m": float(rise), "object_slip_m": float(slip),
-            "object_tilt_rad": tilt, "attempts": self._last["attempts"] + 1,
-            "object_offset_m": float(p_end[1] - self.systems.sequencer.y_target(context)),
-        }
-        obs = self.observe(simulator, context)
-        outcome = classify_attempt(obs, self._last["lifted_and_held"],
-                                   self.systems.sequencer.guard_stopped(context), c)
-        self._last["outcome"] = outcome
-        self._last["terminal"] = terminal_reason(obs, outcome, tilt > np.pi / 4, c)
+        """One attempt, judged by :func:`run_attempt`."""
+        status, judged = run_attempt(self.systems, simulator, self.config,
+                                     self._last["attempts"], self._episode["z0_m"])
+        self._last = judged
         return status
 
     def observe(self, simulator: Simulator, context: Context) -> np.ndarray:

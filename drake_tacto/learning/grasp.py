@@ -1,0 +1,332 @@
+"""PPO on ``drake_tacto/GraspApproach-v0`` (thesis chapter 3): training, checkpoints, curves.
+
+Training (:func:`train`): stable-baselines3 PPO, ``MlpPolicy`` with two hidden layers of 64
+(thesis), a rollout of ``n_steps`` = 2048 attempts per policy update in total (thesis:
+2048 steps per training iteration), i.e. ``2048 // n_envs`` per environment, over
+``n_envs`` SubprocVecEnv workers (one process per core). The rest are SB3's defaults,
+spelled out in :class:`TrainConfig`. Outputs under ``out_dir``:
+
+- ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every`` attempts; a new run in
+  the same folder resumes from the newest one (``resume=True``);
+- ``episodes.csv``: one row per finished episode (appended, so it survives a resume):
+  total steps, worker, reward, attempts, success, reason;
+- ``tensorboard/``: SB3's TensorBoard logs plus ``grasp/success_rate`` and
+  ``grasp/attempts``;
+- ``final_model.zip`` and ``learning_curves.png`` (reward and steps per episode with
+  50-episode moving averages, the thesis' figure);
+- ``train_summary.json``: wall time, attempts, attempts per second.
+
+Loading (:func:`load_model`) validates the file and the spaces and raises
+:class:`CheckpointError` with a readable message otherwise.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+import zipfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from drake_tacto.simulate import write_atomically
+
+ENV_ID = "drake_tacto/GraspApproach-v0"
+
+
+@dataclass
+class TrainConfig:
+    """PPO settings (SB3 names; defaults are SB3's unless the thesis says otherwise)."""
+
+    total_timesteps: int = 20480
+    """Attempts to train for in total, across workers (10 rollouts of 2048)."""
+    n_envs: int = 2
+    """SubprocVecEnv workers (one per core); 1 runs in-process (DummyVecEnv)."""
+    n_steps: int = 2048
+    """Attempts per rollout over all workers (thesis: 2048); per worker n_steps // n_envs."""
+    batch_size: int = 64
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden layers of policy and value networks (thesis: 2 x 64)."""
+    seed: int = 0
+    """Seeds PPO (torch) and the workers' episodes (worker i: seed + i at its first reset)."""
+    checkpoint_every: int = 1024
+    """Attempts between checkpoints (total over workers)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """GraspConfig overrides for the training envs."""
+    device: str = "cpu"
+
+    def per_env_steps(self) -> int:
+        """Rollout length of each worker."""
+        if self.n_envs < 1 or self.n_steps < self.n_envs:
+            raise ValueError(f"need 1 <= n_envs <= n_steps, got {self.n_envs}, {self.n_steps}")
+        return self.n_steps // self.n_envs
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, corrupt or made for other spaces."""
+
+
+def make_env(env_kwargs: dict[str, Any] | None = None) -> gym.Env:
+    """One monitored grasp env (TimeLimit 50 from the registration)."""
+    from stable_baselines3.common.monitor import Monitor
+
+    import drake_tacto.envs  # noqa: F401 (registers the env)
+
+    return Monitor(gym.make(ENV_ID, **(env_kwargs or {})), info_keywords=("is_success",))
+
+
+def make_vec_env(n_envs: int, seed: int, env_kwargs: dict[str, Any] | None = None) -> Any:
+    """``n_envs`` grasp envs, worker i seeded ``seed + i`` at its first reset.
+
+    SubprocVecEnv (``spawn``: no forked Drake state) or, for one env, DummyVecEnv.
+    """
+    from functools import partial
+
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    fns = [partial(make_env, env_kwargs) for _ in range(n_envs)]
+    env = DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns, start_method="spawn")
+    env.seed(seed)
+    return env
+
+
+def latest_checkpoint(out_dir: Path) -> Path | None:
+    """The newest ``checkpoints/ppo_<steps>_steps.zip`` in ``out_dir`` (None if none)."""
+    files = list((Path(out_dir) / "checkpoints").glob("ppo_*_steps.zip"))
+    if not files:
+        return None
+    return max(files, key=lambda p: int(p.stem.split("_")[1]))
+
+
+def load_model(path: str | Path, env: gym.Env | None = None, *, device: str = "cpu") -> Any:
+    """Loads an SB3 PPO zip; checks it against ``env``'s spaces (default: a fresh env's).
+
+    Raises:
+        CheckpointError: missing file, not a valid SB3 zip (corrupt or truncated), not a
+            PPO model, or observation/action spaces that differ from the env's.
+    """
+    from stable_baselines3 import PPO
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path}: not a zip file (corrupt or not an SB3 checkpoint)")
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+            bad = z.testzip()
+        if bad is not None or not {"data", "policy.pth"} <= names:
+            raise CheckpointError(f"{path}: damaged SB3 checkpoint (member {bad!r}; has "
+                                  f"{sorted(names)})")
+        model = PPO.load(path, device=device)
+    except CheckpointError:
+        raise
+    except Exception as err:  # SB3/torch raise many types on a corrupt file
+        raise CheckpointError(f"{path}: cannot load as a PPO checkpoint: {err}") from None
+    if env is None:
+        import drake_tacto.envs  # noqa: F401
+        from drake_tacto.envs.grasp import GraspApproachTask
+
+        task = GraspApproachTask()
+        obs_space, act_space = task.observation_space, task.action_space
+    else:
+        obs_space, act_space = env.observation_space, env.action_space
+    for name, mine, theirs in (("observation", obs_space, model.observation_space),
+                               ("action", act_space, model.action_space)):
+        if not _same_box(mine, theirs):
+            raise CheckpointError(f"{path}: {name} space {theirs} does not match the "
+                                  f"environment's {mine}")
+    return model
+
+
+def _same_box(a: gym.Space, b: gym.Space) -> bool:
+    if not (isinstance(a, gym.spaces.Box) and isinstance(b, gym.spaces.Box)):
+        return a == b
+    return (a.shape == b.shape and np.allclose(a.low, b.low) and np.allclose(a.high, b.high))
+
+
+def _callbacks(cfg: TrainConfig, out_dir: Path, start_steps: int) -> list[Any]:
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    class Progress(BaseCallback):
+        """A tqdm bar over attempts (SB3's own needs ``rich``)."""
+
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=cfg.total_timesteps, initial=self.model.num_timesteps,
+                            unit="attempt", smoothing=0.1)
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.model.num_timesteps - self.bar.n)
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    class Episodes(BaseCallback):
+        """Appends each finished episode to episodes.csv; logs success and attempts."""
+
+        def _on_training_start(self) -> None:
+            self.path = out_dir / "episodes.csv"
+            new = not self.path.exists()
+            self.file = self.path.open("a", newline="")
+            self.writer = csv.writer(self.file)
+            if new:
+                self.writer.writerow(["timesteps", "worker", "reward", "attempts", "success",
+                                      "reason"])
+            self.recent: list[tuple[float, float]] = []
+
+        def _on_step(self) -> bool:
+            for i, (done, info) in enumerate(zip(self.locals["dones"], self.locals["infos"],
+                                                 strict=True)):
+                if not done or "episode" not in info:
+                    continue
+                ep = info["episode"]
+                success = bool(info.get("is_success", False))
+                reason = info.get("terminal") or info.get("failure") or (
+                    "truncated" if info.get("TimeLimit.truncated") else "")
+                self.writer.writerow([self.model.num_timesteps, i, round(float(ep["r"]), 4),
+                                      int(ep["l"]), int(success), str(reason)[:80]])
+                self.recent = (self.recent + [(float(success), float(ep["l"]))])[-50:]
+            if self.recent:
+                s, n = np.mean(self.recent, axis=0)
+                self.logger.record("grasp/success_rate", s)
+                self.logger.record("grasp/attempts", n)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            self.file.flush()
+
+        def _on_training_end(self) -> None:
+            self.file.close()
+
+    class Checkpoints(BaseCallback):
+        """Saves ``checkpoints/ppo_<steps>_steps.zip`` (atomically) every so often."""
+
+        def _on_training_start(self) -> None:
+            self.last = self.model.num_timesteps
+
+        def _on_step(self) -> bool:
+            if self.model.num_timesteps - self.last >= cfg.checkpoint_every:
+                self.last = self.model.num_timesteps
+                save_model(self.model, out_dir / "checkpoints" /
+                           f"ppo_{self.model.num_timesteps}_steps.zip")
+            return True
+
+    return [Progress(), Episodes(), Checkpoints()]
+
+
+def save_model(model: Any, path: Path) -> Path:
+    """``model.save`` through a temporary file and a rename (no half-written zips)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.zip")
+    model.save(tmp)
+    tmp.replace(path)
+    return path
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict[str, Any]:
+    """Trains (or resumes) PPO on the grasp env; returns the summary (also saved as JSON)."""
+    import torch
+    from stable_baselines3 import PPO
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)  # a 2 x 64 MLP: threads only compete with the simulators
+    checkpoint = latest_checkpoint(out_dir) if resume else None
+    # A resumed run draws fresh episodes: offset the worker seeds by the steps done.
+    start = 0 if checkpoint is None else int(checkpoint.stem.split("_")[1])
+    env = make_vec_env(cfg.n_envs, cfg.seed + start, cfg.env_kwargs)
+    try:
+        if checkpoint is not None:
+            model = load_model(checkpoint, env, device=cfg.device)
+            model.set_env(env)
+            env.seed(cfg.seed + start)
+            print(f"resuming from {checkpoint} ({model.num_timesteps} attempts done)")
+        else:
+            model = PPO(
+                "MlpPolicy", env, n_steps=cfg.per_env_steps(), batch_size=cfg.batch_size,
+                n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
+                gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
+                vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed,
+                policy_kwargs={"net_arch": list(cfg.net_arch)},
+                tensorboard_log=str(out_dir / "tensorboard"), device=cfg.device, verbose=0)
+            env.seed(cfg.seed)  # PPO(seed=...) seeds too; explicit for the record
+        write_atomically(out_dir / "train_config.json", json.dumps(asdict(cfg), indent=2))
+        remaining = cfg.total_timesteps - model.num_timesteps
+        t0, steps0 = time.perf_counter(), model.num_timesteps
+        if remaining > 0:
+            model.learn(remaining, callback=_callbacks(cfg, out_dir, start),
+                        reset_num_timesteps=False, tb_log_name="ppo")
+        wall = time.perf_counter() - t0
+        save_model(model, out_dir / "final_model.zip")
+    finally:
+        env.close()
+    done = model.num_timesteps - steps0
+    summary = {"attempts": int(model.num_timesteps), "attempts_this_run": int(done),
+               "wall_time_s": round(wall, 1),
+               "attempts_per_s": round(done / wall, 3) if wall > 0 else None,
+               "n_envs": cfg.n_envs, "resumed_from": str(checkpoint) if checkpoint else None}
+    previous = out_dir / "train_summary.json"
+    if checkpoint is not None and previous.exists():
+        summary["wall_time_total_s"] = round(
+            json.loads(previous.read_text()).get("wall_time_total_s", 0.0) + wall, 1)
+    else:
+        summary["wall_time_total_s"] = summary["wall_time_s"]
+    write_atomically(previous, json.dumps(summary, indent=2))
+    if (out_dir / "episodes.csv").exists():
+        plot_learning_curves(out_dir / "episodes.csv", out_dir / "learning_curves.png")
+    return summary
+
+
+def moving_average(values: np.ndarray, window: int = 50) -> np.ndarray:
+    """Trailing mean over up to ``window`` values (the first ones use what exists)."""
+    values = np.asarray(values, dtype=float)
+    c = np.cumsum(np.r_[0.0, values])
+    n = np.minimum(np.arange(1, len(values) + 1), window)
+    return (c[1:] - c[np.arange(1, len(values) + 1) - n]) / n
+
+
+def plot_learning_curves(episodes_csv: str | Path, out: str | Path, window: int = 50) -> Path:
+    """Reward and attempts per episode with ``window``-episode moving averages (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(Path(episodes_csv).open()))
+    reward = np.array([float(r["reward"]) for r in rows])
+    steps = np.array([float(r["attempts"]) for r in rows])
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for ax, y, name in ((axes[0], reward, "reward per episode"),
+                        (axes[1], steps, "attempts per episode")):
+        x = np.arange(1, len(y) + 1)
+        ax.plot(x, y, ".", ms=3, alpha=0.4, label=name)
+        if len(y):
+            ax.plot(x, moving_average(y, window), "-", lw=2, label=f"{window}-episode mean")
+        ax.set_ylabel(name.split(" per")[0])
+        ax.legend(loc="best")
+        ax.grid(alpha=0.3)
+    axes[1].set_xlabel("episode")
+    fig.suptitle("PPO grasp approach under positional uncertainty")
+    fig.tight_layout()
+    out = Path(out)
+    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(out)
+    return out

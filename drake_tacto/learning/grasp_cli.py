@@ -1,0 +1,107 @@
+"""``drake-tacto grasp train | evaluate | replay``: the chapter 3 experiment's commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    kwargs: dict[str, Any] = {}
+    for name in ("step_m", "error_std_m", "error_mean_m"):
+        value = getattr(args, name, None)
+        if value is not None:
+            kwargs[name] = value
+    return kwargs
+
+
+def _add_env_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--step-m", type=float, default=None,
+                   help="target correction per unit action [m] (default 0.04; thesis 0.005)")
+    p.add_argument("--error-std-m", type=float, default=None,
+                   help="camera error standard deviation along y [m] (default 0.02)")
+    p.add_argument("--error-mean-m", type=float, default=None,
+                   help="camera error mean along y [m] (default 0)")
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.grasp import TrainConfig, train
+
+    cfg = TrainConfig(total_timesteps=args.total_timesteps, n_envs=args.n_envs,
+                      seed=args.seed, checkpoint_every=args.checkpoint_every,
+                      learning_rate=args.learning_rate, env_kwargs=_env_kwargs(args))
+    if args.test:  # a smoke run: two tiny rollouts
+        cfg.total_timesteps, cfg.n_steps, cfg.batch_size, cfg.checkpoint_every = 16, 8, 8, 8
+    summary = train(cfg, args.out, resume=not args.no_resume)
+    print(json.dumps(summary, indent=2))
+    print(f"wrote {Path(args.out) / 'final_model.zip'}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.grasp_eval import METHODS, evaluate, write_report
+
+    methods = args.methods or [m for m in METHODS if m != "ppo" or args.model]
+    if "ppo" in methods and not args.model:
+        raise ValueError("method 'ppo' needs --model PATH (a checkpoint zip)")
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    results = evaluate(methods, seeds, model_path=args.model, workers=args.workers,
+                       env_kwargs=_env_kwargs(args))
+    table = write_report(results, args.out, title=f"{args.episodes} held-out episodes, seeds "
+                         f"{seeds[0]}..{seeds[-1]}")
+    print(table)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.grasp_eval import replay
+
+    for path, record in replay(args.model, args.out, episodes=args.episodes, seed=args.seed,
+                               env_kwargs=_env_kwargs(args)):
+        print(f"wrote {path}: {record}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Adds ``grasp`` with ``train``, ``evaluate`` and ``replay``."""
+    grasp = subparsers.add_parser("grasp", help="grasp approach under positional uncertainty "
+                                  "(thesis chapter 3)")
+    sub = grasp.add_subparsers(dest="grasp_command", required=True)
+
+    p = sub.add_parser("train", help="PPO on drake_tacto/GraspApproach-v0 (resumes)")
+    p.add_argument("--out", type=Path, default=Path("runs/grasp"), help="run folder")
+    p.add_argument("--total-timesteps", type=int, default=20480,
+                   help="attempts in total over all workers (default 20480 = 10 rollouts)")
+    p.add_argument("--n-envs", type=int, default=2, help="SubprocVecEnv workers (default 2)")
+    p.add_argument("--seed", type=int, default=0, help="PPO and episode seed")
+    p.add_argument("--learning-rate", type=float, default=3e-4)
+    p.add_argument("--checkpoint-every", type=int, default=1024, help="attempts")
+    p.add_argument("--no-resume", action="store_true",
+                   help="start afresh even if the folder has checkpoints")
+    p.add_argument("--test", action="store_true", help="16-attempt smoke run")
+    _add_env_options(p)
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("evaluate", help="success rate and attempts on held-out seeds, with "
+                       "the baselines")
+    p.add_argument("--model", type=Path, default=None, help="PPO checkpoint zip")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=100000,
+                   help="first held-out seed (training uses small seeds)")
+    p.add_argument("--methods", nargs="+", default=None,
+                   help="subset of: ppo camera random scripted")
+    p.add_argument("--workers", type=int, default=2, help="processes")
+    p.add_argument("--out", type=Path, default=Path("runs/grasp/evaluation.md"))
+    _add_env_options(p)
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("replay", help="the policy in the Diagram: HTML replays of episodes")
+    p.add_argument("model", type=Path, help="PPO checkpoint zip")
+    p.add_argument("--out", type=Path, default=Path("runs/grasp/replay"), help="folder")
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--seed", type=int, default=200000)
+    _add_env_options(p)
+    p.set_defaults(func=_cmd_replay)
