@@ -1,0 +1,75 @@
+"""The online yaw estimator in the Diagram equals the offline model on the same window."""
+
+import numpy as np
+import torch
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import TrajectorySource
+
+from drake_tacto.builder import build_scene
+from drake_tacto.learning.pose.align import align_run
+from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord
+from drake_tacto.learning.pose.generate import GenerateConfig, _object_scenario, operator_profile
+from drake_tacto.learning.pose.models import ModelSpec, build_model
+from drake_tacto.learning.pose.windows import Standardizer, make_windows
+from drake_tacto.systems.controllers import PressureGraspController
+from drake_tacto.systems.logger import SampleLogger
+from drake_tacto.systems.yaw_estimator import add_online_yaw_estimator
+
+
+def test_online_estimate_equals_offline_prediction():
+    torch.manual_seed(0)
+    window, n_features = 12, 40
+    rng = np.random.default_rng(0)
+    counts = np.arange(n_features) % 10 == 0
+    standardizer = Standardizer(mean=np.where(counts, 820.0, 0.0),
+                                std=np.where(counts, 20.0, 0.3))
+    model = build_model(ModelSpec("gru", n_features, window, recurrent=(8,), dense=(4,)),
+                        standardizer)
+
+    config = GenerateConfig()
+    scenario = _object_scenario(config, "cylinder_65")
+    scene = build_scene(scenario, seed=5)
+    builder = DiagramBuilder()
+    inner = builder.AddNamedSystem("scene", scene.diagram)
+    profile = builder.AddSystem(TrajectorySource(
+        operator_profile(rng, config.operator, 0.5, 2.0)))
+    builder.Connect(profile.get_output_port(), inner.GetInputPort("operator.yaw_rad"))
+    bank = scene.sensors
+    grasp = builder.AddSystem(PressureGraspController(
+        baro_layout=bank.baro_layout, fingers=[0, 0, 1, 1],
+        update_period_s=bank.update_period_s))
+    builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port())
+    builder.Connect(grasp.get_output_port(), inner.GetInputPort("gripper.tension_N"))
+    logger = SampleLogger.AddToBuilder(builder, inner.GetOutputPort("marg_samples"),
+                                       inner.GetOutputPort("baro_samples"), sensors=bank)
+    features, policy = add_online_yaw_estimator(
+        builder, inner.GetOutputPort("marg_samples"), inner.GetOutputPort("baro_samples"),
+        model=model, sensors=bank)
+    diagram = builder.Build()
+    sim = Simulator(diagram)
+    sim.Initialize()
+    online = {}
+    for k in range(30, 45):
+        t = k / 29.95
+        sim.AdvanceTo(t + 1e-4)
+        ctx = sim.get_context()
+        label = features.GetOutputPort("label_t_s").Eval(features.GetMyContextFromRoot(ctx))[0]
+        online[label] = policy.GetOutputPort("action").Eval(policy.GetMyContextFromRoot(ctx))[0]
+
+    modules = []
+    for m in range(4):
+        marg, baro = logger.marg_array(m), logger.baro_array(m)
+        modules.append(ModuleStreams(baro[:, 0], baro[:, 1], marg[:, 0], marg[:, 1:4],
+                                     marg[:, 4:7], marg[:, 7:10]))
+    labels = np.array(sorted(online))
+    record = RunRecord(labels, np.zeros_like(labels), modules,
+                       {"n_modules": 4, "source": "sim"})
+    run = align_run(record, "online")
+    windows = make_windows([run], window)
+    offline = model.predict(windows.gather())
+    assert len(offline) >= 12
+    by_time = dict(zip(windows.label_t_s, offline, strict=True))
+    for t, y in by_time.items():
+        np.testing.assert_allclose(online[t], y, atol=1e-5)
+    assert np.ptp(list(by_time.values())) > 0, "the estimate follows the changing window"
