@@ -7,3 +7,9 @@ gymnasium.register(
     entry_point="drake_tacto.envs.grasp:GraspApproachEnv",
     max_episode_steps=50,
 )
+
+gymnasium.register(
+    id="drake_tacto/PegExtraction-v0",
+    entry_point="drake_tacto.envs.extract:make_peg_extraction_env",
+    max_episode_steps=40,
+)
