@@ -1,0 +1,129 @@
+"""drake_tacto/GraspApproach-v0: checkers, reward branches, termination, seeds, faults."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import drake_tacto.envs  # noqa: F401 (registration)
+from drake_tacto.envs.grasp import (
+    GraspApproachEnv,
+    GraspConfig,
+    classify_attempt,
+    terminal_reason,
+    tilt_vector,
+)
+
+CONFIG = GraspConfig()
+
+
+@pytest.fixture(scope="module")
+def env():
+    """One env for the module (building the scene costs about a second)."""
+    e = gym.make("drake_tacto/GraspApproach-v0")
+    yield e
+    e.close()
+
+
+def obs_of(baro=(1.0, 1.0), tilt=(0.0, 0.0)):
+    o = np.zeros(12)
+    o[4:6] = baro
+    o[6], o[9] = tilt
+    return o
+
+
+def test_checkers(env):
+    gym_check_env(env.unwrapped, skip_render_check=True)
+    sb3_check_env(env.unwrapped)
+    assert env.spec.max_episode_steps == 50
+
+
+@pytest.mark.parametrize("obs, held, guard, expected", [
+    (obs_of(baro=(1.15, 1.15)), True, False, "success"),
+    (obs_of(baro=(1.001, 1.12), tilt=(0.0, 0.2)), False, True, "one_sided"),
+    (obs_of(tilt=(0.0, 0.1)), False, False, "collision"),
+    (obs_of(), False, True, "collision"),
+    (obs_of(), False, False, "no_grasp"),
+    (obs_of(baro=(1.1, 1.1)), False, False, "no_grasp"),
+])
+def test_reward_branches(obs, held, guard, expected):
+    outcome = classify_attempt(obs, held, guard, CONFIG)
+    assert outcome == expected
+    assert CONFIG.rewards[outcome] == (0.5 if expected == "success" else -0.1)
+
+
+def test_termination_rules():
+    assert terminal_reason(obs_of(), "success", False, CONFIG) == "success"
+    assert terminal_reason(obs_of(baro=(1.5, 1.0)), "one_sided", False, CONFIG) == \
+        "excessive_pressure"
+    assert terminal_reason(obs_of(tilt=(0.7, 0.0)), "collision", False, CONFIG) == \
+        "wrong_contact"
+    assert terminal_reason(obs_of(), "collision", True, CONFIG) == "object_knocked_over"
+    assert terminal_reason(obs_of(tilt=(0.1, 0.0)), "collision", False, CONFIG) is None
+
+
+def test_tilt_vector_is_heading_free():
+    R = np.eye(3)
+    yaw = np.array([np.cos(0.3), 0.0, 0.0, np.sin(0.3)])  # pure heading: no tilt
+    np.testing.assert_allclose(tilt_vector(yaw, R), 0.0, atol=1e-12)
+    roll = np.array([np.cos(0.05), np.sin(0.05), 0.0, 0.0])  # 0.1 rad about x
+    np.testing.assert_allclose(np.linalg.norm(tilt_vector(roll, R)), 0.1, atol=1e-9)
+
+
+@pytest.mark.parametrize("error_m, expected", [(0.0, "success"), (0.03, "collision"),
+                                               (0.07, "no_grasp")])
+def test_physical_attempts(error_m, expected):
+    """The geometry: direct grasp, a jaw on the cuboid, nothing touched (noise-free)."""
+    e = GraspApproachEnv(error_mean_m=error_m, error_std_m=0.0, object_jitter_m=0.0,
+                         sensor_noise=False)
+    e.reset(seed=0)
+    _, reward, terminated, truncated, info = e.step(np.zeros(1, dtype=np.float32))
+    assert info["outcome"] == expected
+    assert terminated == (expected == "success") and not truncated
+    assert reward == CONFIG.rewards[expected]
+
+
+def test_seed_determinism_and_clipping(env):
+    def rollout(seed):
+        obs, info = env.reset(seed=seed)
+        out = [obs]
+        for a in (0.3, 5.0):
+            obs, r, te, tr, info = env.step(np.array([a], dtype=np.float32))
+            out.append(np.r_[obs, r, info["y_target_m"]])
+            if te or tr:
+                break
+        return np.concatenate(out), info
+
+    a, info = rollout(7)
+    b, _ = rollout(7)
+    np.testing.assert_array_equal(a, b)
+    assert rollout(8)[0].shape != a.shape or not np.array_equal(rollout(8)[0], a)
+    if "action_clipped" in info:
+        assert info["action_clipped"]
+
+
+def test_bad_actions_and_truncation(env):
+    env.reset(seed=1)
+    for bad in (np.array([np.nan], dtype=np.float32), np.array([np.inf], dtype=np.float32)):
+        with pytest.raises(ValueError):
+            env.step(bad)
+    _, _, _, _, info = env.step(np.array([3.0], dtype=np.float32))
+    assert info["action_clipped"]
+    # A failure inside the step (here the IK) truncates with the reason in info.
+    seq = env.unwrapped.task.systems.sequencer
+    original = seq.arm_q
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("IK solver crashed")
+
+    seq.arm_q = broken
+    try:
+        env.reset(seed=2)
+        _, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
+    finally:
+        seq.arm_q = original
+    assert truncated and not terminated and reward == 0.0
+    assert "IK solver crashed" in info["failure"]
+    env.reset(seed=3)  # and the env works again after a reset
+    env.step(np.zeros(1, dtype=np.float32))

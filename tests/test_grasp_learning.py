@@ -1,0 +1,91 @@
+"""Grasp learning: a tiny PPO run end to end, checkpoints, the policy as a Drake system."""
+
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from drake_tacto.envs.grasp import GraspConfig, build_grasp_diagram, start_episode
+from drake_tacto.learning.grasp import (
+    CheckpointError,
+    TrainConfig,
+    latest_checkpoint,
+    load_model,
+    moving_average,
+    train,
+)
+from drake_tacto.learning.grasp_eval import ScriptedTactile
+from drake_tacto.systems.policy import LearnedPolicySystem
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grasp_run")
+    cfg = TrainConfig(total_timesteps=8, n_envs=1, n_steps=4, batch_size=4, n_epochs=1,
+                      checkpoint_every=4)
+    summary = train(cfg, out)
+    assert summary["attempts"] == 8
+    return out
+
+
+def test_short_ppo_run_and_resume(run_dir):
+    assert (run_dir / "final_model.zip").is_file()
+    assert (run_dir / "learning_curves.png").is_file()
+    assert latest_checkpoint(run_dir).name == "ppo_8_steps.zip"
+    cfg = TrainConfig(total_timesteps=12, n_envs=1, n_steps=4, batch_size=4, n_epochs=1,
+                      checkpoint_every=4)
+    summary = train(cfg, run_dir)  # resumes from ppo_8_steps.zip
+    assert summary["resumed_from"].endswith("ppo_8_steps.zip")
+    assert summary["attempts"] == 12
+
+
+def test_bad_checkpoints(run_dir, tmp_path):
+    garbage = tmp_path / "garbage.zip"
+    garbage.write_bytes(b"not a zip at all")
+    with pytest.raises(CheckpointError, match="not a zip"):
+        load_model(garbage)
+    truncated = tmp_path / "truncated.zip"
+    truncated.write_bytes((run_dir / "final_model.zip").read_bytes()[:2000])
+    with pytest.raises(CheckpointError):
+        load_model(truncated)
+    with pytest.raises(CheckpointError, match="not found"):
+        load_model(tmp_path / "missing.zip")
+    from stable_baselines3 import PPO
+
+    other = PPO("MlpPolicy", gym.make("Pendulum-v1"), n_steps=8, batch_size=8)
+    other.save(tmp_path / "pendulum.zip")
+    assert zipfile.is_zipfile(tmp_path / "pendulum.zip")
+    with pytest.raises(CheckpointError, match="observation space"):
+        load_model(tmp_path / "pendulum.zip")
+
+
+def test_policy_system_matches_sb3(run_dir):
+    model = load_model(run_dir / "final_model.zip")
+    config = GraspConfig()
+    policy = LearnedPolicySystem.from_sb3(model, update_period_s=config.attempt_s)
+    systems = build_grasp_diagram(config, policy=policy)
+    simulator = Simulator(systems.diagram)
+    context = simulator.get_mutable_context()
+    start_episode(systems, context, config, np.random.default_rng(0))
+    simulator.Initialize()
+    for t in (0.0, config.settle_s + config.attempt_s):  # the initial and a later update
+        simulator.AdvanceTo(t + 1e-3)
+        obs = systems.diagram.GetOutputPort("observation").Eval(context)
+        action = policy.GetOutputPort("action").Eval(policy.GetMyContextFromRoot(context))
+        expected = model.predict(obs.astype(np.float32), deterministic=True)[0]
+        np.testing.assert_allclose(action, expected, rtol=0, atol=1e-6)
+
+
+def test_scripted_baseline_steps_toward_pressed_side():
+    config = GraspConfig()
+    s = ScriptedTactile()
+    s.reset(0, config, np.zeros(12))
+    assert s.act(np.r_[np.zeros(4), 1.0, 1.0, np.zeros(6)]) == 0.0  # nothing known yet
+    right = np.r_[np.zeros(4), 1.0, 1.1, np.zeros(6)]
+    assert s.act(right) == pytest.approx(-0.02 / config.step_m)
+
+
+def test_moving_average():
+    np.testing.assert_allclose(moving_average(np.array([1.0, 3.0, 5.0]), 2), [1, 2, 4])
