@@ -201,97 +201,126 @@ def _clip(v: float, lim: float) -> float:
     return -lim if v < -lim else (lim if v > lim else v)
 
 
+# Columns of the per-module parameter matrix and entries of the scalar parameter vector.
+_MP_BARO_PERIOD, _MP_BARO_PHASE, _MP_BASELINE, _MP_MARG_PERIOD, _MP_MARG_PHASE = 0, 1, 2, 3, 4
+_MP_ACC_BIAS, _MP_GYRO_BIAS, _MP_HARD_IRON, _MP_SIZE = 5, 8, 11, 14
+(_C_BARO_JITTER, _C_SENSITIVITY, _C_ALPHA, _C_BARO_NOISE, _C_P_LO, _C_P_HI, _C_N_COUNTS,
+ _C_MARG_JITTER, _C_ACC_NOISE, _C_ACC_RANGE, _C_GYRO_NOISE, _C_GYRO_RANGE, _C_MAG_NOISE,
+ _C_MAG_RANGE, _C_B_W) = range(15)
+_C_SIZE = _C_B_W + 3  # B_W takes three entries
+
+
 @numba.njit(cache=True)
-def process_ticks(ticks: np.ndarray, prev: np.ndarray, lp: np.ndarray, t_end: float, h: float,
-                  seed: int, baro_period: np.ndarray, baro_phase: np.ndarray, baro_jitter: float,
-                  baseline: np.ndarray, sensitivity: float, alpha: float, baro_noise: float,
-                  p_lo: float, p_hi: float, n_counts: int, marg_period: np.ndarray,
-                  marg_phase: np.ndarray, marg_jitter: float, acc_bias: np.ndarray,
-                  acc_noise: float, acc_range: float, gyro_bias: np.ndarray, gyro_noise: float,
-                  gyro_range: float, hard_iron: np.ndarray, mag_noise: float, mag_range: float,
-                  B_W: np.ndarray, baro_out: np.ndarray, baro_count: np.ndarray,
-                  marg_out: np.ndarray, marg_count: np.ndarray) -> None:
+def _internal_layout(n_modules: int) -> tuple[int, int, int, int, int]:
+    """Offsets in the internal state: init flag, prev ticks, low-pass, latest baro, latest marg."""
+    prev = 1
+    lp = prev + n_modules * TICK_SIZE
+    latest_baro = lp + n_modules
+    latest_marg = latest_baro + 3 * n_modules
+    return 0, prev, lp, latest_baro, latest_marg
+
+
+@numba.njit(cache=True)
+def process_ticks(ticks: np.ndarray, internal: np.ndarray, t_end: float, h: float, seed: int,
+                  mp: np.ndarray, c: np.ndarray, baro_block: np.ndarray, max_baro: int,
+                  marg_block: np.ndarray, max_marg: int) -> None:
     """Turn N buffered physics ticks into barometer and MARG samples for every module.
 
-    ``ticks`` (N, n_modules, TICK_SIZE) holds ticks at t_end − (N−1−i)·h; ``prev`` the tick
-    at t_end − N·h. ``lp`` (n_modules) carries the low-passed normal load across calls.
-    Samples whose timestamps fall in (t_end − N·h, t_end] are written, values interpolated
-    linearly between ticks.
+    ``ticks`` (N, n_modules, TICK_SIZE) holds the ticks at t_end − (N−1−i)·h. ``internal``
+    (updated in place) holds the tick before them, the low-passed normal load and each
+    module's latest samples. Samples whose timestamps fall in (t_end − N·h, t_end] are
+    written into the flat blocks (layout: :class:`BlockLayout`), values interpolated
+    linearly between ticks. ``mp`` holds per-module constants, ``c`` the scalar ones.
     """
     n_ticks, n_modules = ticks.shape[0], ticks.shape[1]
+    _, o_prev, o_lp, o_lb, o_lm = _internal_layout(n_modules)
     t0 = t_end - n_ticks * h
     load = np.empty(n_ticks + 1)
+    baro_block[:] = np.nan
+    marg_block[:] = np.nan
+    p_lo, p_hi, n_counts = c[_C_P_LO], c[_C_P_HI], c[_C_N_COUNTS]
     for m in range(n_modules):
+        prev = internal[o_prev + m * TICK_SIZE: o_prev + (m + 1) * TICK_SIZE]
         # Barometer: low-passed normal load at each tick.
-        load[0] = lp[m]
+        load[0] = internal[o_lp + m]
         for i in range(n_ticks):
-            load[i + 1] = load[i] + alpha * (_normal_load(ticks[i, m]) - load[i])
-        lp[m] = load[n_ticks]
+            load[i + 1] = load[i] + c[_C_ALPHA] * (_normal_load(ticks[i, m]) - load[i])
+        internal[o_lp + m] = load[n_ticks]
+        period, phase = mp[m, _MP_BARO_PERIOD], mp[m, _MP_BARO_PHASE]
+        base = n_modules + m * max_baro * 3
         nb = 0
-        k = max(0, int(math.floor((t0 - baro_phase[m]) / baro_period[m])) - 1)
+        k = max(0, int(math.floor((t0 - phase) / period)) - 1)
         while True:
-            t = _sample_time(baro_phase[m], baro_period[m], baro_jitter, seed, 1, m, k)
+            t = _sample_time(phase, period, c[_C_BARO_JITTER], seed, 1, m, k)
             if t > t_end:
                 break  # timestamps increase with k: jitter < period / 4
-            if t > t0 and nb < baro_out.shape[1]:
+            if t > t0 and nb < max_baro:
                 s = (t - t0) / h
                 j = min(int(s), n_ticks - 1)
                 f = s - j
                 value = load[j] * (1.0 - f) + load[j + 1] * f
-                p = baseline[m] + sensitivity * value + baro_noise * _normal(seed, 1, m, 0, k)
+                p = (mp[m, _MP_BASELINE] + c[_C_SENSITIVITY] * value
+                     + c[_C_BARO_NOISE] * _normal(seed, 1, m, 0, k))
                 p = min(max(p, p_lo), p_hi)
                 counts = float(round((p - p_lo) / (p_hi - p_lo) * (n_counts - 1)))
-                baro_out[m, nb, 0] = t
-                baro_out[m, nb, 1] = counts
-                baro_out[m, nb, 2] = p_lo + counts * (p_hi - p_lo) / (n_counts - 1)
+                row = base + nb * 3
+                baro_block[row] = t
+                baro_block[row + 1] = counts
+                baro_block[row + 2] = p_lo + counts * (p_hi - p_lo) / (n_counts - 1)
+                for q in range(3):
+                    internal[o_lb + 3 * m + q] = baro_block[row + q]
                 nb += 1
             k += 1
-        baro_count[m] = nb
+        baro_block[m] = nb
         # MARG.
+        period, phase = mp[m, _MP_MARG_PERIOD], mp[m, _MP_MARG_PHASE]
+        base = n_modules + m * max_marg * 10
         nm = 0
-        k = max(0, int(math.floor((t0 - marg_phase[m]) / marg_period[m])) - 1)
+        k = max(0, int(math.floor((t0 - phase) / period)) - 1)
         while True:
-            t = _sample_time(marg_phase[m], marg_period[m], marg_jitter, seed, 2, m, k)
+            t = _sample_time(phase, period, c[_C_MARG_JITTER], seed, 2, m, k)
             if t > t_end:
-                break  # timestamps increase with k: jitter < period / 4
-            if t > t0 and nm < marg_out.shape[1]:
+                break
+            if t > t0 and nm < max_marg:
                 s = (t - t0) / h
                 j = min(int(s), n_ticks - 1)
                 f = s - j
-                a = prev[m] if j == 0 else ticks[j - 1, m]
+                a = prev if j == 0 else ticks[j - 1, m]
                 b = ticks[j, m]
-                out = marg_out[m, nm]
-                out[0] = t
-                for c in range(3):
-                    acc = a[_ACC + c] * (1.0 - f) + b[_ACC + c] * f + acc_bias[m, c]
-                    out[1 + c] = _clip(acc + acc_noise * _normal(seed, 2, m, c, k), acc_range)
-                    gyr = a[_GYRO + c] * (1.0 - f) + b[_GYRO + c] * f + gyro_bias[m, c]
-                    out[4 + c] = _clip(gyr + gyro_noise * _normal(seed, 2, m, 3 + c, k), gyro_range)
+                row = base + nm * 10
+                marg_block[row] = t
+                for q in range(3):
+                    acc = a[_ACC + q] * (1.0 - f) + b[_ACC + q] * f + mp[m, _MP_ACC_BIAS + q]
+                    marg_block[row + 1 + q] = _clip(
+                        acc + c[_C_ACC_NOISE] * _normal(seed, 2, m, q, k), c[_C_ACC_RANGE])
+                    gyr = a[_GYRO + q] * (1.0 - f) + b[_GYRO + q] * f + mp[m, _MP_GYRO_BIAS + q]
+                    marg_block[row + 4 + q] = _clip(
+                        gyr + c[_C_GYRO_NOISE] * _normal(seed, 2, m, 3 + q, k), c[_C_GYRO_RANGE])
                 w = a[0] * (1.0 - f) + b[0] * f
                 x = a[1] * (1.0 - f) + b[1] * f
                 y = a[2] * (1.0 - f) + b[2] * f
                 z = a[3] * (1.0 - f) + b[3] * f
                 n = math.sqrt(w * w + x * x + y * y + z * z)
                 w, x, y, z = w / n, x / n, y / n, z / n
-                # B_C = R_WC^T B_W (chip axes = skin axes).
-                r00 = 1 - 2 * (y * y + z * z)
-                r01 = 2 * (x * y - w * z)
-                r02 = 2 * (x * z + w * y)
-                r10 = 2 * (x * y + w * z)
-                r11 = 1 - 2 * (x * x + z * z)
-                r12 = 2 * (y * z - w * x)
-                r20 = 2 * (x * z - w * y)
-                r21 = 2 * (y * z + w * x)
-                r22 = 1 - 2 * (x * x + y * y)
-                bc0 = r00 * B_W[0] + r10 * B_W[1] + r20 * B_W[2]
-                bc1 = r01 * B_W[0] + r11 * B_W[1] + r21 * B_W[2]
-                bc2 = r02 * B_W[0] + r12 * B_W[1] + r22 * B_W[2]
-                out[7] = _clip(bc0 + hard_iron[m, 0] + mag_noise * _normal(seed, 2, m, 6, k), mag_range)
-                out[8] = _clip(bc1 + hard_iron[m, 1] + mag_noise * _normal(seed, 2, m, 7, k), mag_range)
-                out[9] = _clip(bc2 + hard_iron[m, 2] + mag_noise * _normal(seed, 2, m, 8, k), mag_range)
+                # B_C = R_WCᵀ B_W (chip axes = skin axes): the columns of R_WC dotted with B_W.
+                bw0, bw1, bw2 = c[_C_B_W], c[_C_B_W + 1], c[_C_B_W + 2]
+                col = ((1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)),
+                       (2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)),
+                       (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)))
+                for q in range(3):
+                    bc = col[q][0] * bw0 + col[q][1] * bw1 + col[q][2] * bw2
+                    marg_block[row + 7 + q] = _clip(
+                        bc + mp[m, _MP_HARD_IRON + q]
+                        + c[_C_MAG_NOISE] * _normal(seed, 2, m, 6 + q, k), c[_C_MAG_RANGE])
+                for q in range(10):
+                    internal[o_lm + 10 * m + q] = marg_block[row + q]
                 nm += 1
             k += 1
-        marg_count[m] = nm
+        marg_block[m] = nm
+    # Remember the newest tick for the next call's interpolation.
+    for m in range(n_modules):
+        for q in range(TICK_SIZE):
+            internal[o_prev + m * TICK_SIZE + q] = ticks[n_ticks - 1, m, q]
 
 
 # ----------------------------------------------------------------------------- Drake systems
@@ -341,87 +370,86 @@ class TactileSensorBank(LeafSystem):
             n, int(self.update_period_s * fastest(b.rate_hz, b.rate_spread)) + 3, len(BARO_CHANNELS))
         self.marg_layout = BlockLayout(
             n, int(self.update_period_s * fastest(m.rate_hz, m.rate_spread)) + 3, len(MARG_CHANNELS))
-        self._params_cache: dict[int, _ModuleParams] = {}
+        self._params_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        _, _, _, self._o_lb, self._o_lm = _internal_layout(n)
+        internal = np.zeros(self._o_lm + 10 * n)
+        internal[self._o_lb:] = np.nan
 
         self._seed_index = self.DeclareNumericParameter(BasicVector([float(seed)]))
         self.DeclareVectorInputPort("physics_ticks", self.ticks_per_update * n * TICK_SIZE)
-        self._init = self.DeclareDiscreteState(1)
-        self._prev = self.DeclareDiscreteState(n * TICK_SIZE)
-        self._lp = self.DeclareDiscreteState(n)
-        self._latest_baro = self.DeclareDiscreteState(np.full(n * 3, np.nan))
-        self._latest_marg = self.DeclareDiscreteState(np.full(n * 10, np.nan))
+        self._internal = self.DeclareDiscreteState(internal)
         self._baro = self.DeclareDiscreteState(self.baro_layout.empty())
         self._marg = self.DeclareDiscreteState(self.marg_layout.empty())
         self.DeclarePeriodicDiscreteUpdateEvent(self.update_period_s, 0.0, self._update)
         self.DeclareStateOutputPort("marg_samples", self._marg)
         self.DeclareStateOutputPort("baro_samples", self._baro)
+        ticket = {self.discrete_state_ticket(self._internal)}
         for i, name in enumerate(self.module_names):
+            lm, lb = self._o_lm + 10 * i, self._o_lb + 3 * i
             self.DeclareVectorOutputPort(
-                f"{name}.marg", 10, lambda c, o, i=i: o.SetFromVector(
-                    c.get_discrete_state(self._latest_marg).value()[10 * i: 10 * i + 10]),
-                prerequisites_of_calc={self.discrete_state_ticket(self._latest_marg)})
+                f"{name}.marg", 10, lambda c, o, lm=lm: o.SetFromVector(
+                    c.get_discrete_state(self._internal).value()[lm: lm + 10]),
+                prerequisites_of_calc=ticket)
             self.DeclareVectorOutputPort(
-                f"{name}.barometer", 3, lambda c, o, i=i: o.SetFromVector(
-                    c.get_discrete_state(self._latest_baro).value()[3 * i: 3 * i + 3]),
-                prerequisites_of_calc={self.discrete_state_ticket(self._latest_baro)})
+                f"{name}.barometer", 3, lambda c, o, lb=lb: o.SetFromVector(
+                    c.get_discrete_state(self._internal).value()[lb: lb + 3]),
+                prerequisites_of_calc=ticket)
 
     def set_seed(self, context, seed: int) -> None:  # noqa: ANN001
         """Set the noise seed in this system's ``context``."""
         context.get_mutable_numeric_parameter(self._seed_index).SetAtIndex(0, float(seed))
 
     def module_params(self, seed: int) -> _ModuleParams:
-        """Per-module clocks and calibration constants for ``seed`` (cached)."""
+        """Per-module clocks and calibration constants for ``seed``."""
+        return draw_module_params(self.config, len(self.module_names), seed)
+
+    def _packed_params(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """(per-module matrix, scalar vector) for the kernel, cached per seed."""
         if seed not in self._params_cache:
-            self._params_cache[seed] = draw_module_params(
-                self.config, len(self.module_names), seed)
+            p = self.module_params(seed)
+            mp = np.zeros((len(self.module_names), _MP_SIZE))
+            mp[:, _MP_BARO_PERIOD], mp[:, _MP_BARO_PHASE] = p.baro_period, p.baro_phase
+            mp[:, _MP_BASELINE] = p.baro_baseline
+            mp[:, _MP_MARG_PERIOD], mp[:, _MP_MARG_PHASE] = p.marg_period, p.marg_phase
+            mp[:, _MP_ACC_BIAS:_MP_ACC_BIAS + 3] = p.acc_bias
+            mp[:, _MP_GYRO_BIAS:_MP_GYRO_BIAS + 3] = p.gyro_bias
+            mp[:, _MP_HARD_IRON:_MP_HARD_IRON + 3] = p.hard_iron
+            cfg, b, m = self.config, self.config.barometer, self.config.marg
+            nf = 0.0 if cfg.noise_free else 1.0
+            c = np.zeros(_C_SIZE)
+            c[_C_BARO_JITTER], c[_C_SENSITIVITY] = nf * b.jitter_s, b.sensitivity_kPa_per_N
+            c[_C_ALPHA] = 1.0 - math.exp(-self.tick_s / b.time_constant_s)
+            c[_C_BARO_NOISE], c[_C_P_LO], c[_C_P_HI] = nf * b.noise_kPa, *b.range_kPa
+            c[_C_N_COUNTS], c[_C_MARG_JITTER] = 2 ** b.bits, nf * m.jitter_s
+            c[_C_ACC_NOISE], c[_C_ACC_RANGE] = nf * m.acc_noise_m_s2, m.acc_range_g * GRAVITY_M_S2
+            c[_C_GYRO_NOISE] = nf * m.gyro_noise_rad_s
+            c[_C_GYRO_RANGE] = math.radians(m.gyro_range_dps)
+            c[_C_MAG_NOISE], c[_C_MAG_RANGE] = nf * m.mag_noise_gauss, m.mag_range_gauss
+            c[_C_B_W:_C_B_W + 3] = m.earth_field_W_gauss
+            self._params_cache[seed] = (mp, c)
         return self._params_cache[seed]
 
     def _update(self, context, discrete_state) -> None:  # noqa: ANN001
         n = len(self.module_names)
         ticks = self.get_input_port(0).Eval(context).reshape(self.ticks_per_update, n, TICK_SIZE)
-        seed = int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0))
-        cfg, b, m = self.config, self.config.barometer, self.config.marg
-        nf = 0.0 if cfg.noise_free else 1.0
-        if context.get_discrete_state(self._init).GetAtIndex(0) == 0.0:
+        internal = context.get_discrete_state(self._internal).value().copy()
+        if internal[0] == 0.0:
             # First update: nothing buffered yet; remember the current tick and emit nothing.
-            prev = ticks[-1].copy()
-            lp = np.array([_normal_load(prev[i]) for i in range(n)])
-            discrete_state.get_mutable_vector(self._init).SetAtIndex(0, 1.0)
-            discrete_state.get_mutable_vector(self._prev).SetFromVector(prev.ravel())
-            discrete_state.get_mutable_vector(self._lp).SetFromVector(lp)
+            internal[0] = 1.0
+            internal[1: 1 + n * TICK_SIZE] = ticks[-1].ravel()
+            internal[1 + n * TICK_SIZE: 1 + n * TICK_SIZE + n] = [
+                _normal_load(ticks[-1, i]) for i in range(n)]
+            discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
             return
-        p = self.module_params(seed)
-        prev = context.get_discrete_state(self._prev).value().reshape(n, TICK_SIZE)
-        lp = context.get_discrete_state(self._lp).value().copy()
-        baro_counts = np.zeros(n, dtype=np.int64)
-        marg_counts = np.zeros(n, dtype=np.int64)
-        baro = np.full((n, self.baro_layout.max_samples, self.baro_layout.n_channels), np.nan)
-        marg = np.full((n, self.marg_layout.max_samples, self.marg_layout.n_channels), np.nan)
-        process_ticks(
-            ticks, prev, lp, context.get_time(), self.tick_s, seed,
-            p.baro_period, p.baro_phase, nf * b.jitter_s, p.baro_baseline,
-            b.sensitivity_kPa_per_N, 1.0 - math.exp(-self.tick_s / b.time_constant_s),
-            nf * b.noise_kPa, b.range_kPa[0], b.range_kPa[1], 2 ** b.bits,
-            p.marg_period, p.marg_phase, nf * m.jitter_s, p.acc_bias, nf * m.acc_noise_m_s2,
-            m.acc_range_g * GRAVITY_M_S2, p.gyro_bias, nf * m.gyro_noise_rad_s,
-            math.radians(m.gyro_range_dps), p.hard_iron, nf * m.mag_noise_gauss,
-            m.mag_range_gauss, np.asarray(m.earth_field_W_gauss, dtype=float),
-            baro, baro_counts, marg, marg_counts)
-        latest_baro = context.get_discrete_state(self._latest_baro).value().reshape(n, 3).copy()
-        latest_marg = context.get_discrete_state(self._latest_marg).value().reshape(n, 10).copy()
-        for i in range(n):
-            if baro_counts[i]:
-                latest_baro[i] = baro[i, baro_counts[i] - 1]
-            if marg_counts[i]:
-                latest_marg[i] = marg[i, marg_counts[i] - 1]
-        discrete_state.get_mutable_vector(self._prev).SetFromVector(ticks[-1].ravel())
-        discrete_state.get_mutable_vector(self._lp).SetFromVector(lp)
-        discrete_state.get_mutable_vector(self._latest_baro).SetFromVector(latest_baro.ravel())
-        discrete_state.get_mutable_vector(self._latest_marg).SetFromVector(latest_marg.ravel())
-        discrete_state.get_mutable_vector(self._baro).SetFromVector(
-            self.baro_layout.pack(baro_counts, baro))
-        discrete_state.get_mutable_vector(self._marg).SetFromVector(
-            self.marg_layout.pack(marg_counts, marg))
+        seed = int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0))
+        mp, c = self._packed_params(seed)
+        baro = np.empty(self.baro_layout.size)
+        marg = np.empty(self.marg_layout.size)
+        process_ticks(ticks, internal, context.get_time(), self.tick_s, seed, mp, c,
+                      baro, self.baro_layout.max_samples, marg, self.marg_layout.max_samples)
+        discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
+        discrete_state.get_mutable_vector(self._baro).SetFromVector(baro)
+        discrete_state.get_mutable_vector(self._marg).SetFromVector(marg)
 
 
 @dataclass
