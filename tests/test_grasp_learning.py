@@ -89,3 +89,35 @@ def test_scripted_baseline_steps_toward_pressed_side():
 
 def test_moving_average():
     np.testing.assert_allclose(moving_average(np.array([1.0, 3.0, 5.0]), 2), [1, 2, 4])
+
+
+def test_training_goes_on_after_a_simulation_failure():
+    from stable_baselines3 import PPO
+
+    from drake_tacto.learning.grasp import make_vec_env
+
+    vec = make_vec_env(1, seed=5)
+    seq = vec.envs[0].unwrapped.task.systems.sequencer
+    original, calls = seq.arm_q, {"n": 0}
+
+    def fails_once(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("solver failure injected")
+        return original(*args, **kwargs)
+
+    seq.arm_q = fails_once
+    infos = []
+
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Collect(BaseCallback):
+        def _on_step(self):
+            infos.extend(self.locals["infos"])
+            return True
+
+    model = PPO("MlpPolicy", vec, n_steps=4, batch_size=4, n_epochs=1, seed=0)
+    model.learn(8, callback=Collect())
+    assert model.num_timesteps == 8
+    assert any("solver failure injected" in str(i.get("failure", "")) for i in infos)
+    vec.close()

@@ -295,9 +295,8 @@ class GraspAttemptSequencer(LeafSystem):
         self._arm_cmd = self.DeclareDiscreteState(self._home_q.copy())
         self._grip_cmd = self.DeclareDiscreteState([GRIPPER_OPEN_M])
         self._obs = self.DeclareDiscreteState(np.r_[np.zeros(4), 1.0, 1.0, np.zeros(6)])
-        # Internal: y_est, y_target, n_attempts, guard stop, frozen tick, home baro (2),
-        # home samples, q_from(4), q_hover(4), q_grasp(4), q_lift_from(4), eff_ref(4),
-        # baro at grasp (2).
+        # Internal (see the _Y_EST... indices): y_est, y_target, attempts started, guard
+        # stop, home samples, home baro (2), q_from, q_hover, q_grasp, q_lift_from, eff_ref.
         self._mem = self.DeclareDiscreteState(np.zeros(_MEM_SIZE))
         self.DeclareStateOutputPort("arm.q_cmd", self._arm_cmd)
         self.DeclareStateOutputPort("gripper.q_cmd", self._grip_cmd)

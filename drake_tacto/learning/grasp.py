@@ -50,7 +50,8 @@ class TrainConfig:
     """Attempts per rollout over all workers (thesis: 2048); per worker n_steps // n_envs."""
     batch_size: int = 64
     n_epochs: int = 10
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-3
+    """Adam step size (SB3: 3e-4); larger because a run affords only a few rollouts."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_range: float = 0.2
@@ -59,6 +60,10 @@ class TrainConfig:
     max_grad_norm: float = 0.5
     net_arch: list[int] = field(default_factory=lambda: [64, 64])
     """Hidden layers of policy and value networks (thesis: 2 x 64)."""
+    log_std_init: float = -0.5
+    """Initial log standard deviation of the Gaussian policy (SB3: 0). At 0 the first
+    attempts spread over ±40 mm, wider than the camera error; −0.5 (σ_a ≈ 0.6) explores
+    the contact band without throwing the first attempt away."""
     seed: int = 0
     """Seeds PPO (torch) and the workers' episodes (worker i: seed + i at its first reset)."""
     checkpoint_every: int = 1024
@@ -84,7 +89,8 @@ def make_env(env_kwargs: dict[str, Any] | None = None) -> gym.Env:
 
     import drake_tacto.envs  # noqa: F401 (registers the env)
 
-    return Monitor(gym.make(ENV_ID, **(env_kwargs or {})), info_keywords=("is_success",))
+    # No info_keywords: a failed step's info carries only the failure (see DrakeTaskEnv).
+    return Monitor(gym.make(ENV_ID, **(env_kwargs or {})))
 
 
 def make_vec_env(n_envs: int, seed: int, env_kwargs: dict[str, Any] | None = None) -> Any:
@@ -263,7 +269,8 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict
                 n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
                 gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
                 vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed,
-                policy_kwargs={"net_arch": list(cfg.net_arch)},
+                policy_kwargs={"net_arch": list(cfg.net_arch),
+                               "log_std_init": cfg.log_std_init},
                 tensorboard_log=str(out_dir / "tensorboard"), device=cfg.device, verbose=0)
             env.seed(cfg.seed)  # PPO(seed=...) seeds too; explicit for the record
         write_atomically(out_dir / "train_config.json", json.dumps(asdict(cfg), indent=2))

@@ -47,8 +47,15 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if "ppo" in methods and not args.model:
         raise ValueError("method 'ppo' needs --model PATH (a checkpoint zip)")
     seeds = list(range(args.seed, args.seed + args.episodes))
-    results = evaluate(methods, seeds, model_path=args.model, workers=args.workers,
-                       env_kwargs=_env_kwargs(args))
+    previous: dict[str, Any] = {}
+    cache = Path(args.out).with_suffix(".json")
+    if args.reuse and cache.exists():  # methods already evaluated on exactly these seeds
+        previous = {m: r for m, r in json.loads(cache.read_text()).items()
+                    if m in methods and m != "ppo" and [x["seed"] for x in r] == seeds}
+    todo = [m for m in methods if m not in previous]
+    results = evaluate(todo, seeds, model_path=args.model, workers=args.workers,
+                       env_kwargs=_env_kwargs(args)) if todo else {}
+    results = {m: previous.get(m) or results[m] for m in methods}
     table = write_report(results, args.out, title=f"{args.episodes} held-out episodes, seeds "
                          f"{seeds[0]}..{seeds[-1]}")
     print(table)
@@ -77,7 +84,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="attempts in total over all workers (default 20480 = 10 rollouts)")
     p.add_argument("--n-envs", type=int, default=2, help="SubprocVecEnv workers (default 2)")
     p.add_argument("--seed", type=int, default=0, help="PPO and episode seed")
-    p.add_argument("--learning-rate", type=float, default=3e-4)
+    p.add_argument("--learning-rate", type=float, default=1e-3)
     p.add_argument("--checkpoint-every", type=int, default=1024, help="attempts")
     p.add_argument("--no-resume", action="store_true",
                    help="start afresh even if the folder has checkpoints")
@@ -95,6 +102,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="subset of: ppo camera random scripted")
     p.add_argument("--workers", type=int, default=2, help="processes")
     p.add_argument("--out", type=Path, default=Path("runs/grasp/evaluation.md"))
+    p.add_argument("--reuse", action="store_true",
+                   help="take baseline results on the same seeds from OUT's .json")
     _add_env_options(p)
     p.set_defaults(func=_cmd_evaluate)
 
