@@ -73,3 +73,23 @@ def test_online_estimate_equals_offline_prediction():
     for t, y in by_time.items():
         np.testing.assert_allclose(online[t], y, atol=1e-5)
     assert np.ptp(list(by_time.values())) > 0, "the estimate follows the changing window"
+
+
+def test_live_scene_writes_replay_with_estimate_and_plot(tmp_path):
+    from test_replay import recorded_animations
+
+    from drake_tacto.learning.pose.live import run_live
+    from drake_tacto.learning.pose.models import save_model
+
+    n_features, window = 40, 8
+    model = build_model(ModelSpec("ridge", n_features, window),
+                        Standardizer(mean=np.zeros(n_features), std=np.full(n_features, 50.0)))
+    model.intercept = np.pi / 2
+    path = save_model(tmp_path / "ridge.safetensors", model)
+    result = run_live(path, duration_s=2.2, html=tmp_path / "live.html",
+                      plot=tmp_path / "live.png")
+    assert len(result.t_s) >= 15 and np.all(np.isfinite(result.estimate_rad))
+    assert abs(np.median(result.truth_rad) - np.pi / 2) < 0.1
+    [animation] = recorded_animations((tmp_path / "live.html").read_text())
+    assert {"/yaw/estimate", "/yaw/truth"} <= {a["path"] for a in animation["animations"]}
+    assert (tmp_path / "live.png").stat().st_size > 10_000

@@ -45,6 +45,18 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _live(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.pose.live import run_live
+
+    result = run_live(args.model, object_name=args.object, duration_s=args.duration,
+                      seed=args.seed, html=args.html, plot=args.plot)
+    for path in (args.html, args.plot):
+        if path is not None:
+            print(f"wrote {path}")
+    print(f"online estimate over {len(result.t_s)} frames: MAE {result.mae_rad:.4f} rad")
+    return 0
+
+
 def _import(args: argparse.Namespace) -> int:
     from drake_tacto.learning.pose.dataset import write_run
     from drake_tacto.learning.pose.importer import BagTopics, import_bag_run, import_csv_run
@@ -96,6 +108,16 @@ def register(sub: argparse._SubParsersAction) -> None:
             p.add_argument("--model", type=Path, default=None, help="a saved model to score")
             p.add_argument("--out", type=Path, default=Path("runs/pose/results"))
         p.set_defaults(func=func)
+
+    p = cmds.add_parser("live", help="run a trained model online in the simulated rig")
+    p.add_argument("model", type=Path, help="a model saved by `pose train` (.safetensors)")
+    p.add_argument("--object", default="cylinder_65",
+                   choices=["cylinder_57", "cylinder_65", "cylinder_80"])
+    p.add_argument("--duration", type=float, default=8.0, help="simulated time [s]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--html", type=Path, default=None, help="replay with estimate and truth")
+    p.add_argument("--plot", type=Path, default=None, help="estimate and truth over time")
+    p.set_defaults(func=_live)
 
     p = cmds.add_parser("import", help="a real recording (CSV directory or ROS bag) → run file")
     p.add_argument("source", type=Path)

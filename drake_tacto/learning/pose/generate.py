@@ -154,15 +154,27 @@ def _object_scenario(config: GenerateConfig, object_name: str) -> Scenario:
     return scenario
 
 
-def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed: int,
-                 ) -> RunRecord:
-    """One run: grasp, operator moves, logs; deterministic in ``seed``."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, run_index, 0x5EED]))
+@dataclass
+class Rig:
+    """The chapter 2 rig wired for a run: the builder still open for additions."""
+
+    builder: DiagramBuilder
+    scene_system: object
+    scene: object
+    logger: SampleLogger
+    pose_log: object
+    sensor_seed: int
+    duration_s: float
+
+
+def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator,
+              *, meshcat: object | None = None, duration_s: float | None = None) -> Rig:
+    """Scene + operator profile + pressure grasp controller + sample and pose logs."""
     scenario = _object_scenario(config, object_name)
-    duration = config.grasp.settle_s + config.frames / config.camera.rate_hz + 0.1
+    duration = duration_s or config.grasp.settle_s + config.frames / config.camera.rate_hz + 0.1
     builder = DiagramBuilder()
     sensor_seed = int(rng.integers(2**31))
-    scene = build_scene(scenario, seed=sensor_seed)
+    scene = build_scene(scenario, seed=sensor_seed, meshcat=meshcat)
     inner = builder.AddNamedSystem("scene", scene.diagram)
     profile = builder.AddNamedSystem("operator_profile", TrajectorySource(
         operator_profile(rng, config.operator, config.grasp.settle_s, duration)))
@@ -178,10 +190,20 @@ def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed:
     logger = SampleLogger.AddToBuilder(builder, inner.GetOutputPort("marg_samples"),
                                        inner.GetOutputPort("baro_samples"), sensors=bank)
     pose_log = LogVectorOutput(inner.GetOutputPort("object.state"), builder, 0.002)
-    diagram = builder.Build()
+    return Rig(builder, inner, scene, logger, pose_log, sensor_seed, duration)
+
+
+def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed: int,
+                 ) -> RunRecord:
+    """One run: grasp, operator moves, logs; deterministic in ``seed``."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, run_index, 0x5EED]))
+    rig = build_rig(config, object_name, rng)
+    scenario, logger, pose_log = rig.scene.scenario, rig.logger, rig.pose_log
+    sensor_seed = rig.sensor_seed
+    diagram = rig.builder.Build()
     simulator = Simulator(diagram)
     simulator.Initialize()
-    simulator.AdvanceTo(duration)
+    simulator.AdvanceTo(rig.duration_s)
 
     cam = config.camera
     period = 1.0 / cam.rate_hz

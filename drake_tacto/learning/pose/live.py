@@ -1,0 +1,134 @@
+"""``drake-tacto pose live``: a trained yaw model running inside the simulated rig.
+
+The rig of :mod:`.generate` (grasp, operator moves) plus the online estimator
+(:func:`~drake_tacto.systems.yaw_estimator.add_online_yaw_estimator`). The replay shows two
+needles over the object: green, the camera's angle (truth); red, the estimate. The plot
+shows both over time.
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydrake.geometry import Box, Meshcat, Rgba
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import Context, LeafSystem
+
+from drake_tacto.learning.pose.generate import GenerateConfig, build_rig, camera_labels
+from drake_tacto.learning.pose.models import load_model
+from drake_tacto.simulate import frame_camera, write_atomically
+from drake_tacto.systems.yaw_estimator import add_online_yaw_estimator
+
+
+class _NeedleOverlay(LeafSystem):
+    """Publishes the estimate as a needle into the Meshcat recording at the camera rate."""
+
+    def __init__(self, meshcat: Meshcat, p_WO: np.ndarray, rate_hz: float) -> None:
+        super().__init__()
+        self._meshcat, self._p = meshcat, np.asarray(p_WO) + [0.0, 0.0, 0.065]
+        self.DeclareVectorInputPort("estimate", 1)
+        self.DeclareVectorInputPort("object_state", 13)
+        for name, color in (("estimate", Rgba(0.9, 0.1, 0.1, 1)), ("truth", Rgba(0.1, 0.8, 0.1, 1))):
+            meshcat.SetObject(f"/yaw/{name}", Box(0.09, 0.004, 0.002), color)
+        self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._publish)
+
+    def _publish(self, context: Context) -> None:
+        t = context.get_time()
+        estimate = self.get_input_port(0).Eval(context)[0]
+        q = self.get_input_port(1).Eval(context)[:4]
+        w, x, y, z = q / np.linalg.norm(q)
+        truth = np.arctan2(1 - 2 * (y * y + z * z), 2 * (x * y + w * z))
+        for name, angle, dz in (("estimate", estimate, 0.004), ("truth", truth, 0.0)):
+            # Camera angle θ (clockwise from the camera x = world y) → needle yaw π/2 − θ.
+            X = RigidTransform(RotationMatrix.MakeZRotation(np.pi / 2 - angle), self._p + [0, 0, dz])
+            self._meshcat.SetTransform(f"/yaw/{name}", X, t)
+
+
+@dataclass
+class LiveResult:
+    """Estimates [rad] at their label times [s] and the camera angle there."""
+
+    t_s: np.ndarray
+    estimate_rad: np.ndarray
+    truth_rad: np.ndarray
+
+    @property
+    def mae_rad(self) -> float:
+        return float(np.mean(np.abs(self.estimate_rad - self.truth_rad)))
+
+
+def run_live(model_path: str | Path, *, object_name: str = "cylinder_65", duration_s: float = 8.0,
+             seed: int = 0, html: str | Path | None = None, plot: str | Path | None = None,
+             ) -> LiveResult:
+    """Simulate the rig with the model estimating the yaw online; optional replay and plot."""
+    model = load_model(model_path)
+    config = GenerateConfig()
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x11FE]))
+    meshcat = Meshcat() if html is not None else None
+    rig = build_rig(config, object_name, rng, meshcat=meshcat, duration_s=duration_s)
+    features, policy = add_online_yaw_estimator(
+        rig.builder, rig.scene_system.GetOutputPort("marg_samples"),
+        rig.scene_system.GetOutputPort("baro_samples"), model=model, sensors=rig.scene.sensors,
+        label_rate_hz=config.camera.rate_hz)
+    if meshcat is not None:
+        plant = rig.scene.plant
+        body = plant.GetBodyByName("body", rig.scene.instances[rig.scene.scenario.object_model])
+        p_WO = plant.EvalBodyPoseInWorld(plant.CreateDefaultContext(), body).translation()
+        overlay = rig.builder.AddNamedSystem("yaw.overlay",
+                                             _NeedleOverlay(meshcat, p_WO, config.camera.rate_hz))
+        rig.builder.Connect(policy.GetOutputPort("action"), overlay.get_input_port(0))
+        rig.builder.Connect(rig.scene_system.GetOutputPort("object.state"),
+                            overlay.get_input_port(1))
+    diagram = rig.builder.Build()
+    simulator = Simulator(diagram)
+    if meshcat is not None:
+        frame_camera(meshcat, rig.scene)
+        meshcat.StartRecording(frames_per_second=30.0, set_visualizations_while_recording=False)
+    simulator.Initialize()
+    times, estimates = [], []
+    period = 1.0 / config.camera.rate_hz
+    k = 1
+    while k * period < duration_s:
+        simulator.AdvanceTo(k * period + 1e-4)
+        ctx = simulator.get_context()
+        label = features.GetOutputPort("label_t_s").Eval(features.GetMyContextFromRoot(ctx))[0]
+        if label >= config.grasp.settle_s:
+            times.append(label)
+            estimates.append(policy.GetOutputPort("action").Eval(
+                policy.GetMyContextFromRoot(ctx))[0])
+        k += 1
+    log = rig.pose_log.FindLog(simulator.get_context())
+    t = np.asarray(times)
+    marker = 0.6 * 0.065 / 2
+    truth = camera_labels(np.random.default_rng(0), type(config.camera)(marker_noise_m=0.0),
+                          t, log.sample_times(), log.data()[:4], marker)
+    result = LiveResult(t, np.asarray(estimates), truth)
+    if meshcat is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+        write_atomically(html, meshcat.StaticHtml())
+    if plot is not None:
+        _plot(result, Path(plot))
+    return result
+
+
+def _plot(result: LiveResult, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(result.t_s, np.degrees(result.truth_rad), "g-", label="camera (truth)")
+    ax.plot(result.t_s, np.degrees(result.estimate_rad), "r-", label="online estimate")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("yaw [deg]")
+    ax.set_title(f"online yaw estimate, MAE {np.degrees(result.mae_rad):.2f} deg")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
