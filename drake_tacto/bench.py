@@ -48,15 +48,22 @@ def replace_section(path: Path, name: str, body: str) -> None:
 def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
                    out: str | Path = "BENCHMARKS.md") -> dict[str, dict[str, float]]:
     """Measure and write the table; returns {scene: {"bare": rtf, "full": rtf}}."""
-    if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    pinned = hasattr(os, "sched_setaffinity")
+    if pinned:
+        cores = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {min(cores)})
     results: dict[str, dict[str, float]] = {}
-    for name in SCENES:
-        times: dict[str, list[float]] = {"bare": [], "full": []}
-        for _ in range(repeats):
-            for key in times:
-                times[key].append(time_run(name, sensors=key == "full", duration_s=duration_s))
-        results[name] = {k: duration_s / statistics.median(v) for k, v in times.items()}
+    try:
+        for name in SCENES:
+            times: dict[str, list[float]] = {"bare": [], "full": []}
+            for _ in range(repeats):
+                for key in times:
+                    times[key].append(
+                        time_run(name, sensors=key == "full", duration_s=duration_s))
+            results[name] = {k: duration_s / statistics.median(v) for k, v in times.items()}
+    finally:
+        if pinned:
+            os.sched_setaffinity(0, cores)
     rows = ["| scene | real-time factor, bare plant | with tactile sensors + Madgwick | "
             "sensing overhead |", "|---|---|---|---|"]
     for name, r in results.items():
