@@ -50,15 +50,23 @@ hover value by ``guard_effort_Nm``, so a jaw landing on the cuboid does not crus
 it), close (0.20 s, force-limited jaws), lift back to the hover height (0.20 s) and hold
 (0.10 s). The grasp moment is the end of the close phase.
 
-Defaults (checked by simulation, scripts/bench_grasp.py and tests): the open gap between
-the skins is 50 mm and the cuboid 30 mm, so the direct grasp succeeds for |error| up to
-about 12 mm (a closing jaw pushes the cuboid to the middle); from there to about 59 mm a
-skin or jaw lands on the cuboid (collision) and beyond that nothing is touched. With the
-thesis' σ = 0.02 m about 45% of estimates are grasped directly. The thesis' step of 0.005 m
-per attempt would need at least about 2.9 attempts on average even for an oracle that
-knows the side, so the "about 2 attempts" result is unreachable with it: ``step_m``
-defaults to 0.04 m (one correction spans the contact band); ``step_m=0.005`` restores the
-thesis value.
+Defaults (measured by simulation with sensor noise; tests/test_grasp_env.py checks three
+points): the open gap between the
+skins is 50 mm and the cuboid 30 mm wide. Measured over the camera error e: |e| <= 13 mm is
+grasped directly (the first closing jaw pushes the cuboid to the middle; both barometers
+read about 1.15, i.e. the 5 N jaw force); at about 15 mm one skin lands on the cuboid's
+edge (one-sided pressure, tilt about 15°); 17-25 mm a skin lands on the top face (tilt
+5-10°, guarded stop); 30-56 mm the jaw lands on it (guarded stop: joint-2 effort about
++0.9 N·m against −0.4 N·m free; no pressure, no tilt); beyond about 58 mm nothing is
+touched. With the thesis' σ = 0.02 m, 48% of the estimates are grasped directly. The
+thesis' step of 0.005 m per attempt needs 2.5 attempts on average even for an oracle that
+knows the side and distance, so the "about 2 attempts" result is unreachable with it:
+``step_m`` defaults to 0.04 m (one correction spans most of the contact band; oracle 1.5
+attempts); ``step_m=0.005`` restores the thesis value. ``info`` carries the ground truth
+(true position, error, object offset) for logging only; the observation never does.
+
+The first phase of every attempt is the move above the target, so "the arm moves above the
+estimate" of the reset happens at the start of the first attempt (from home).
 """
 
 from __future__ import annotations

@@ -30,7 +30,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from drake_tacto.learning.grasp import TrainConfig, train
 
     cfg = TrainConfig(total_timesteps=args.total_timesteps, n_envs=args.n_envs,
-                      seed=args.seed, checkpoint_every=args.checkpoint_every,
+                      n_steps=args.n_steps, seed=args.seed,
+                      checkpoint_every=args.checkpoint_every,
                       learning_rate=args.learning_rate, env_kwargs=_env_kwargs(args))
     if args.test:  # a smoke run: two tiny rollouts
         cfg.total_timesteps, cfg.n_steps, cfg.batch_size, cfg.checkpoint_every = 16, 8, 8, 8
@@ -83,6 +84,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--total-timesteps", type=int, default=20480,
                    help="attempts in total over all workers (default 20480 = 10 rollouts)")
     p.add_argument("--n-envs", type=int, default=2, help="SubprocVecEnv workers (default 2)")
+    p.add_argument("--n-steps", type=int, default=2048,
+                   help="attempts per PPO rollout over all workers (thesis and default 2048)")
     p.add_argument("--seed", type=int, default=0, help="PPO and episode seed")
     p.add_argument("--learning-rate", type=float, default=1e-3)
     p.add_argument("--checkpoint-every", type=int, default=1024, help="attempts")
