@@ -70,6 +70,9 @@ class OperatorConfig:
     """Translational stiffness of the grip [N/m] (loose: the gripper holds the object)."""
     force_damping_Ns_m: float = 0.3
     """Translational damping of the grip [N·s/m]."""
+    axis_offset_m: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    """Offset (x, y) of the hand's turning axis from the object's axis, in the object's
+    frame [m]."""
 
 
 @dataclass

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import numpy as np
+from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import (
     FixedOffsetFrame,
@@ -108,22 +109,28 @@ def add_operator_hand(plant: MultibodyPlant, object_instance: ModelInstanceIndex
                       config: OperatorConfig) -> ModelInstanceIndex:
     """Add the operator's hand and its grip on the object (before Finalize()).
 
-    The hand turns about the object's default axis z (a revolute joint ``operator::yaw``
-    whose PD actuator follows the commanded yaw [rad]); the grip is a linear bushing, stiff
-    in yaw and loose in translation, so the gripper, not the operator, holds the object.
+    The hand turns about a vertical axis through the object's default position offset by
+    ``axis_offset_m`` (a person rarely turns an object exactly about its own axis): a
+    revolute joint ``operator::yaw`` whose PD actuator follows the commanded yaw [rad]. The
+    grip is a linear bushing between the hand and the object, stiff in yaw and compliant in
+    translation, so the gripper, not the operator, holds the object up.
     """
     body = plant.GetBodyByName(config.body, object_instance)
     X_WO = plant.GetDefaultFloatingBaseBodyPose(body)
+    X_OJ = RigidTransform([*config.axis_offset_m, 0.0])
     hand_instance = plant.AddModelInstance("operator")
     hand = plant.AddRigidBody("hand", hand_instance, SpatialInertia(
         0.02, np.zeros(3), UnitInertia.SolidCylinder(0.02, 0.02, [0.0, 0.0, 1.0])))
-    axis = plant.AddFrame(FixedOffsetFrame("axis", plant.world_frame(), X_WO, hand_instance))
+    axis = plant.AddFrame(FixedOffsetFrame("axis", plant.world_frame(), X_WO @ X_OJ,
+                                           hand_instance))
     joint = plant.AddJoint(RevoluteJoint("yaw", axis, hand.body_frame(), [0.0, 0.0, 1.0]))
     plant.AddJointActuator("yaw", joint).set_controller_gains(PdControllerGains(p=50.0, d=0.5))
+    grip = plant.AddFrame(FixedOffsetFrame("grip", hand.body_frame(), X_OJ.inverse(),
+                                           hand_instance))
     k_t, c_t = config.torsion_stiffness_Nm_rad, config.torsion_damping_Nms_rad
     k_f, c_f = config.force_stiffness_N_m, config.force_damping_Ns_m
     plant.AddForceElement(LinearBushingRollPitchYaw(
-        hand.body_frame(), body.body_frame(),
+        grip, body.body_frame(),
         [0.0, 0.0, k_t], [0.0, 0.0, c_t], [k_f, k_f, k_f], [c_f, c_f, c_f]))
     return hand_instance
 

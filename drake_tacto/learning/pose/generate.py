@@ -54,6 +54,10 @@ class OperatorConfig:
     """Amplitude of the hand's tremor [rad]."""
     tremor_hz: list[float] = field(default_factory=lambda: [3.0, 7.0])
     """Range of the tremor frequency [Hz]."""
+    axis_offset_m: list[float] = field(default_factory=lambda: [0.006, 0.012])
+    """Range of the distance between the hand's turning axis and the object's axis [m]
+    (drawn per run, in a random direction): turning about an offset axis shifts the object
+    between the fingers."""
 
 
 @dataclass
@@ -171,6 +175,9 @@ def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator
               *, meshcat: object | None = None, duration_s: float | None = None) -> Rig:
     """Scene + operator profile + pressure grasp controller + sample and pose logs."""
     scenario = _object_scenario(config, object_name)
+    offset = rng.uniform(*config.operator.axis_offset_m)
+    direction = rng.uniform(0.0, 2.0 * math.pi)
+    scenario.operator.axis_offset_m = [offset * math.cos(direction), offset * math.sin(direction)]
     duration = duration_s or config.grasp.settle_s + config.frames / config.camera.rate_hz + 0.1
     builder = DiagramBuilder()
     sensor_seed = int(rng.integers(2**31))
