@@ -12,6 +12,7 @@ from drake_tacto.scene import SceneError, load_scenario
 EXPERIMENT_CLIS: tuple[str, ...] = (
     "drake_tacto.learning.pose.cli",
     "drake_tacto.learning.grasp_cli",
+    "drake_tacto.learning.extract_cli",
 )
 
 

@@ -326,23 +326,15 @@ class PegExtractionTask(Task):
     def reward_terms(self, context: Context) -> dict[str, float]:
         """The reward's branch values for the current state (see the module docstring)."""
         m = self._measure(context)
-        c = self.config
         dz = float(m["X_WE"].translation()[2]) - self._z_prev
-        change = float(np.max(np.abs(m["pressure"] - self.pressure0)))
-        success = self.peg_height_m(context) >= c.success_margin_m
-        return {"success": float(success), "pressure_change": change,
-                "rubbing": float(change > c.pressure_threshold),
-                "height": c.height_reward * float(np.clip(dz / c.motion.step_m, -1.0, 1.0))}
+        success = self.peg_height_m(context) >= self.config.success_margin_m
+        return reward_terms(success=success, pressure=m["pressure"], pressure0=self.pressure0,
+                            dz_m=dz, config=self.config)
 
     def reward(self, simulator: Simulator, context: Context, action: Any) -> float:
         """+1 out, −0.5 rubbing, else the height term."""
-        terms = self.reward_terms(context)
-        self._last_terms = terms
-        if terms["success"]:
-            return 1.0
-        if terms["rubbing"]:
-            return -0.5
-        return terms["height"]
+        self._last_terms = self.reward_terms(context)
+        return self._last_terms["reward"]
 
     def terminated(self, simulator: Simulator, context: Context) -> bool:
         """Out, or slipped out of the grip."""
@@ -358,6 +350,28 @@ class PegExtractionTask(Task):
                 "lost": bool(self.slip_m(context) > self.config.lost_m),
                 "pressure": m["pressure"].tolist(), "orientation_deg": self.built.orientation_deg,
                 "ik_failed": self._ik_failed, "t_s": context.get_time(), **self._last_terms}
+
+
+def reward_terms(*, success: bool, pressure: np.ndarray, pressure0: np.ndarray, dz_m: float,
+                 config: ExtractionConfig) -> dict[str, float]:
+    """The thesis' reward and its terms.
+
+    Args:
+        success: the peg is out.
+        pressure: the modules' scaled pressures now; ``pressure0`` at the episode start.
+        dz_m: change of the end-effector height over the step [m].
+        config: thresholds and scales.
+
+    Returns ``reward`` (+1 if success; else −0.5 if a pressure moved more than
+    ``pressure_threshold``; else ``height``), and ``success``, ``pressure_change``,
+    ``rubbing``, ``height``.
+    """
+    change = float(np.max(np.abs(np.asarray(pressure) - np.asarray(pressure0))))
+    rubbing = change > config.pressure_threshold
+    height = config.height_reward * float(np.clip(dz_m / config.motion.step_m, -1.0, 1.0))
+    reward = 1.0 if success else (-0.5 if rubbing else height)
+    return {"reward": reward, "success": float(success), "pressure_change": change,
+            "rubbing": float(rubbing), "height": height}
 
 
 def _surface_offset(plant, arm) -> float:  # noqa: ANN001
@@ -380,7 +394,7 @@ def _wrap(angle: float) -> float:
 
 def make_peg_extraction_env(*, peg: str = "vertical", orientation_deg: float | None = 0.0,
                             max_episode_steps: int | None = None, meshcat: Meshcat | None = None,
-                            **config: Any) -> gym.Env:
+                            render_mode: str | None = None, **config: Any) -> gym.Env:
     """The extraction env (``config``: fields of :class:`ExtractionConfig`).
 
     Registered as ``drake_tacto/PegExtraction-v0`` with ``max_episode_steps=40``.
@@ -389,7 +403,7 @@ def make_peg_extraction_env(*, peg: str = "vertical", orientation_deg: float | N
     task = PegExtractionTask(cfg, meshcat=meshcat)
     return make_task_env(task, max_episode_steps=max_episode_steps,
                          time_step_s=cfg.step_time_s,
-                         rebuild_on_reset=orientation_deg is None)
+                         rebuild_on_reset=orientation_deg is None, render_mode=render_mode)
 
 
 def unwrap_task(env: gym.Env) -> PegExtractionTask:

@@ -1,0 +1,301 @@
+"""DQN training, evaluation and the pretraining experiments of thesis chapter 4.
+
+Experiment: for each peg, the episodes a DQN needs to its first successful extraction, under
+five pretraining conditions and several seeds:
+
+==============  ===========================================================
+condition       pretraining demonstrations
+==============  ===========================================================
+none            none (ε anneals over 200 steps)
+same            the same peg's
+other           one other peg's (vertical→slanted→curved→vertical)
+other_two       the two other pegs'
+all             all three pegs'
+==============  ===========================================================
+
+Runs are recorded one JSON line each in ``results.jsonl`` (a rerun skips finished runs), a run
+that reaches ``max_episodes`` without success is censored at that budget (``censored``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from tqdm import tqdm
+
+from drake_tacto.envs.extract import make_peg_extraction_env
+from drake_tacto.learning.extract_demos import Demonstration, load_demos
+from drake_tacto.learning.extract_pegs import PEG_NAMES
+from drake_tacto.learning.extract_pretrain import (
+    DQNSettings,
+    PretrainConfig,
+    PretrainNet,
+    make_dqn,
+    pretrain,
+)
+
+CONDITIONS = ("none", "same", "other", "other_two", "all")
+MAX_EPISODE_STEPS = 40
+
+
+def pretraining_pegs(peg: str, condition: str) -> list[str]:
+    """The pegs whose demonstrations pretrain a run on ``peg`` under ``condition``."""
+    i = PEG_NAMES.index(peg)
+    others = [p for p in PEG_NAMES if p != peg]
+    return {"none": [], "same": [peg], "other": [PEG_NAMES[(i + 1) % 3]],
+            "other_two": others, "all": list(PEG_NAMES)}[condition]
+
+
+class EpisodeTracker(BaseCallback):
+    """Counts episodes, notes the first success, shows a bar, stops at success or budget.
+
+    Logs ``extract/success`` and ``extract/episode_return`` per episode to TensorBoard.
+    """
+
+    def __init__(self, *, max_episodes: int | None = None, stop_on_success: bool = False,
+                 total_timesteps: int = 0, progress: bool = True) -> None:
+        super().__init__()
+        self.max_episodes, self.stop_on_success = max_episodes, stop_on_success
+        self.episodes = 0
+        self.first_success: int | None = None
+        self.returns: list[float] = []
+        self.successes: list[bool] = []
+        self.failures = 0
+        self._ret = 0.0
+        self._bar = tqdm(total=total_timesteps, unit="step", disable=not progress, delay=1.0)
+
+    def _on_step(self) -> bool:
+        self._bar.update(1)
+        self._ret += float(self.locals["rewards"][0])
+        if not self.locals["dones"][0]:
+            return True
+        info = self.locals["infos"][0]
+        self.episodes += 1
+        ok = bool(info.get("success"))
+        self.failures += int("failure" in info)
+        self.returns.append(self._ret)
+        self.successes.append(ok)
+        self.logger.record("extract/success", float(ok))
+        self.logger.record("extract/episode_return", self._ret)
+        self._ret = 0.0
+        if ok and self.first_success is None:
+            self.first_success = self.episodes
+        self._bar.set_postfix(episodes=self.episodes, first_success=self.first_success)
+        if self.stop_on_success and ok:
+            return False
+        return self.max_episodes is None or self.episodes < self.max_episodes
+
+    def _on_training_end(self) -> None:
+        self._bar.close()
+
+
+def make_train_env(peg: str, orientation_deg: float = 0.0, **config: Any) -> Any:
+    """The extraction env for training (40-step limit, SB3 Monitor)."""
+    from stable_baselines3.common.monitor import Monitor
+
+    return Monitor(make_peg_extraction_env(peg=peg, orientation_deg=orientation_deg,
+                                           max_episode_steps=MAX_EPISODE_STEPS, **config))
+
+
+def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, seed: int,
+          out_dir: str | Path, resume: bool = False, checkpoint_every: int = 500,
+          orientation_deg: float = 0.0, progress: bool = True,
+          settings: DQNSettings | None = None) -> tuple[Any, EpisodeTracker]:
+    """Train a DQN; checkpoints (model and replay buffer) and TensorBoard logs in ``out_dir``.
+
+    ``resume`` continues from the newest checkpoint in ``out_dir/checkpoints``.
+    """
+    from stable_baselines3 import DQN
+
+    out = Path(out_dir)
+    ckpt_dir = out / "checkpoints"
+    env = make_train_env(peg, orientation_deg)
+    model = None
+    if resume:
+        ckpts = sorted(ckpt_dir.glob("dqn_*_steps.zip"),
+                       key=lambda p: int(p.stem.split("_")[-2]))
+        if not ckpts:
+            raise FileNotFoundError(f"{ckpt_dir}: no checkpoint to resume from")
+        model = DQN.load(ckpts[-1], env=env, device="cpu")
+        buf = ckpts[-1].with_name(ckpts[-1].stem.replace("dqn_", "dqn_replay_buffer_") + ".pkl")
+        if buf.is_file():
+            model.load_replay_buffer(buf)
+    if model is None:
+        model = make_dqn(env, pretrained=pretrained, total_timesteps=total_timesteps, seed=seed,
+                         settings=settings, tensorboard_log=str(out / "tb"))
+    tracker = EpisodeTracker(total_timesteps=total_timesteps, progress=progress)
+    ckpt = CheckpointCallback(save_freq=checkpoint_every, save_path=str(ckpt_dir),
+                              name_prefix="dqn", save_replay_buffer=True)
+    model.learn(total_timesteps=total_timesteps, callback=[tracker, ckpt],
+                reset_num_timesteps=not resume, tb_log_name="dqn")
+    model.save(out / "dqn_final.zip")
+    return model, tracker
+
+
+def evaluate(model: Any, peg: str, *, episodes: int, seed: int,
+             orientations: tuple[float, ...] = (0.0,)) -> list[dict[str, Any]]:
+    """Greedy episodes of ``model``: success, steps, return, per episode."""
+    rows = []
+    for phi in orientations:
+        env = make_peg_extraction_env(peg=peg, orientation_deg=phi,
+                                      max_episode_steps=MAX_EPISODE_STEPS)
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed + k)
+            total, steps, info, done = 0.0, 0, {}, False
+            while not done:
+                action, _ = model.predict(obs, deterministic=True)
+                obs, r, term, trunc, info = env.step(int(action))
+                total += r
+                steps += 1
+                done = term or trunc
+            rows.append({"peg": peg, "orientation_deg": phi, "episode": k,
+                         "success": bool(info.get("success")), "steps": steps,
+                         "return": total})
+    return rows
+
+
+# --------------------------------------------------------------------------- experiments
+@dataclass
+class ExperimentProfile:
+    """A grid of runs (see the module docstring)."""
+
+    pegs: tuple[str, ...] = PEG_NAMES
+    conditions: tuple[str, ...] = CONDITIONS
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    max_episodes: int = 300
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+
+
+PROFILES: dict[str, ExperimentProfile] = {
+    "thesis": ExperimentProfile(),
+    "reduced": ExperimentProfile(conditions=("none", "all"), seeds=(0, 1), max_episodes=30),
+    "smoke": ExperimentProfile(pegs=("vertical",), conditions=("none", "all"), seeds=(0,),
+                               max_episodes=3, pretrain=PretrainConfig(epochs=20)),
+}
+
+
+def run_one(peg: str, condition: str, seed: int, demos: list[Demonstration], *,
+            max_episodes: int, pretrain_config: PretrainConfig,
+            progress: bool = False) -> dict[str, Any]:
+    """Episodes to the first success of one run (censored at ``max_episodes``)."""
+    pegs = pretraining_pegs(peg, condition)
+    net = None
+    if pegs:
+        subset = [d for d in demos if d.peg in pegs]
+        if not subset:
+            raise ValueError(f"no demonstrations of {pegs} for condition {condition!r}")
+        cfg = PretrainConfig(**{**pretrain_config.__dict__, "seed": seed})
+        net = pretrain(subset, cfg).net
+    env = make_train_env(peg)
+    budget = max_episodes * MAX_EPISODE_STEPS
+    model = make_dqn(env, pretrained=net, total_timesteps=budget, seed=seed)
+    tracker = EpisodeTracker(max_episodes=max_episodes, stop_on_success=True,
+                             total_timesteps=budget, progress=progress)
+    start = time.perf_counter()
+    model.learn(total_timesteps=budget, callback=tracker)
+    first = tracker.first_success
+    return {"peg": peg, "condition": condition, "seed": seed,
+            "episodes_to_success": first if first is not None else max_episodes,
+            "censored": first is None, "episodes": tracker.episodes,
+            "steps": int(model.num_timesteps), "sim_failures": tracker.failures,
+            "wall_s": time.perf_counter() - start}
+
+
+def run_experiment(profile: ExperimentProfile, demo_paths: list[Path], out_dir: str | Path,
+                   *, progress: bool = True) -> list[dict[str, Any]]:
+    """Run (or resume) the grid; appends to ``out_dir/results.jsonl``; returns all rows."""
+    import torch
+
+    torch.set_num_threads(1)  # tiny networks: one thread is fastest and shares the CPU
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results = out / "results.jsonl"
+    rows = read_results(results)
+    done = {(r["peg"], r["condition"], r["seed"]) for r in rows}
+    demos = load_demos(demo_paths)
+    grid = [(p, c, s) for p in profile.pegs for c in profile.conditions for s in profile.seeds]
+    for peg, cond, seed in tqdm(grid, desc="runs", disable=not progress):
+        if (peg, cond, seed) in done:
+            continue
+        row = run_one(peg, cond, seed, demos, max_episodes=profile.max_episodes,
+                      pretrain_config=profile.pretrain)
+        rows.append(row)
+        with results.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+    return rows
+
+
+def read_results(path: str | Path) -> list[dict[str, Any]]:
+    """Rows of a results.jsonl (empty when absent)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def summary_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown table: mean (and censored count) of episodes to first success."""
+    pegs = [p for p in PEG_NAMES if any(r["peg"] == p for r in rows)]
+    conds = [c for c in CONDITIONS if any(r["condition"] == c for r in rows)]
+    lines = ["| peg | " + " | ".join(conds) + " |", "|---" * (len(conds) + 1) + "|"]
+    for peg in pegs:
+        cells = []
+        for c in conds:
+            v = [r for r in rows if r["peg"] == peg and r["condition"] == c]
+            if not v:
+                cells.append("–")
+                continue
+            n_c = sum(r["censored"] for r in v)
+            mean = np.mean([r["episodes_to_success"] for r in v])
+            cells.append(f"{mean:.1f} (n={len(v)}" + (f", {n_c} censored)" if n_c else ")"))
+        lines.append(f"| {peg} | " + " | ".join(cells) + " |")
+    none = [r["episodes_to_success"] for r in rows if r["condition"] == "none"]
+    pre = [r["episodes_to_success"] for r in rows if r["condition"] != "none"]
+    if none and pre:
+        ratio = np.mean(none) / max(np.mean(pre), 1e-9)
+        lines.append(f"\nno pretraining: mean {np.mean(none):.1f} episodes; any pretraining: "
+                     f"mean {np.mean(pre):.1f}; ratio {ratio:.2f}x (target ≥ 3x; censored runs "
+                     f"count at the budget, so the ratio is a lower bound when 'none' is censored)")
+    return "\n".join(lines)
+
+
+def plot_results(rows: list[dict[str, Any]], out_dir: str | Path) -> list[Path]:
+    """Box plots like the thesis' figures: pretrained vs not, per peg, per condition."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    paths = []
+    fig, ax = plt.subplots(figsize=(4, 3.5))
+    none = [r["episodes_to_success"] for r in rows if r["condition"] == "none"]
+    pre = [r["episodes_to_success"] for r in rows if r["condition"] != "none"]
+    ax.boxplot([none, pre], tick_labels=["no pretraining", "pretraining"])
+    ax.set_ylabel("episodes to first success")
+    fig.tight_layout()
+    paths.append(out / "pretrained_vs_not.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    pegs = [p for p in PEG_NAMES if any(r["peg"] == p for r in rows)]
+    conds = [c for c in CONDITIONS if any(r["condition"] == c for r in rows)]
+    fig, axes = plt.subplots(1, len(pegs), figsize=(4 * len(pegs), 3.5), squeeze=False)
+    for ax, peg in zip(axes[0], pegs, strict=True):
+        data = [[r["episodes_to_success"] for r in rows if r["peg"] == peg
+                 and r["condition"] == c] or [math.nan] for c in conds]
+        ax.boxplot(data, tick_labels=conds)
+        ax.set_title(f"{peg} peg")
+        ax.set_ylabel("episodes to first success")
+        ax.tick_params(axis="x", rotation=30)
+    fig.tight_layout()
+    paths.append(out / "per_peg_conditions.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths

@@ -1,0 +1,171 @@
+"""PegExtraction-v0 physics: the planner extracts each peg along its channel, a straight pull
+does not where the channel bends, the moves go where their labels say, the reward branches."""
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import drake_tacto.envs  # noqa: F401 (registration)
+from drake_tacto.envs.extract import (
+    ExtractionConfig,
+    make_peg_extraction_env,
+    reward_terms,
+    unwrap_task,
+)
+from drake_tacto.learning.extract_motion import (
+    ACTIONS,
+    EndEffectorTarget,
+    MotionConfig,
+    action_index,
+    apply_action,
+)
+from drake_tacto.learning.extract_planner import (
+    ChannelPlanner,
+    PlannerConfig,
+    straight_pull_actions,
+)
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+_ENVS: dict[str, gym.Env] = {}
+
+
+def env_of(peg: str) -> gym.Env:
+    """One env per peg for the whole module (building costs about a second)."""
+    if peg not in _ENVS:
+        _ENVS[peg] = make_peg_extraction_env(peg=peg, orientation_deg=0.0, max_episode_steps=45)
+    return _ENVS[peg]
+
+
+def run(env: gym.Env, choose, n: int) -> tuple[list[float], dict]:
+    rewards, info = [], {}
+    task = unwrap_task(env)
+    for _ in range(n):
+        _, r, term, trunc, info = env.step(choose(task))
+        rewards.append(r)
+        if term or trunc:
+            break
+    return rewards, info
+
+
+@pytest.mark.parametrize("peg", ["vertical", "slanted", "curved"])
+def test_planner_extracts_each_peg_along_its_channel(peg):
+    env = env_of(peg)
+    env.reset(seed=0)
+    task = unwrap_task(env)
+    planner = ChannelPlanner(task.spec, task.built.X_WH, task.target, task.built.commander.p_WJ,
+                             task.config.motion, PlannerConfig(), np.random.default_rng(0))
+    # Two points of the shank inside the channel: its deep end and the mouth point.
+    deep = task.spec.peg_boxes()[-1]
+    pts = np.array([deep.X.multiply([0.0, 0.0, -deep.size[2] / 2]), np.zeros(3)]).T
+    path = np.array([task.spec.peg_pose_on_path(s).multiply(pts) for s in np.linspace(0, 1, 401)])
+    slips, deviations = [], []
+
+    def choose(t):
+        ctx = t.built.simulator.get_context()
+        slips.append(t.slip_m(ctx))
+        now = (t.built.X_WH.inverse() @ t._measure(ctx)["X_WP"]).multiply(pts)
+        deviations.append(np.min(np.max(np.linalg.norm(path - now, axis=1), axis=1)))
+        return planner.choose(t.target)
+
+    rewards, info = run(env, choose, 40)
+    assert info["success"] and not info["lost"]
+    assert rewards[-1] == 1.0  # reward branch (c)
+    assert max(slips) < 0.003  # the peg followed the hand...
+    # ... and stayed on the channel's path: both shank points within 5 mm of a path pose
+    # (3 mm clearance; a single 5 mm step across a 45° channel is 3.5 mm off its axis).
+    assert max(deviations) < 0.005, max(deviations)
+
+
+@pytest.mark.parametrize("peg", ["slanted", "curved"])
+def test_straight_pull_does_not_extract_where_the_channel_bends(peg):
+    env = env_of(peg)
+    env.reset(seed=0)
+    pulls = iter(straight_pull_actions(20))
+    _, info = run(env, lambda t: next(pulls), 20)
+    assert not info["success"]
+    assert info["lost"] or info["peg_height_m"] < -0.01
+
+
+def test_moves_are_as_labelled_kinematically():
+    p_WJ = np.array([0.012, 0.0, 0.087])
+    start = EndEffectorTarget(np.array([0.2, 0.05, 0.07]), math.pi / 2)
+    m = MotionConfig()
+    yaw = start.heading_rad(p_WJ)
+    x_A = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    r = np.linalg.norm(start.p_WE[:2] - p_WJ[:2])
+    expected = {"x+": (m.step_m * x_A, 0.0), "x-": (-m.step_m * x_A, 0.0),
+                "z+": (np.array([0, 0, m.step_m]), 0.0), "z-": (np.array([0, 0, -m.step_m]), 0.0),
+                "pitch+": (np.zeros(3), m.pitch_step_rad),
+                "pitch-": (np.zeros(3), -m.pitch_step_rad)}
+    for name, (dp, dpitch) in expected.items():
+        new = apply_action(start, action_index(name), p_WJ, m)
+        np.testing.assert_allclose(new.p_WE - start.p_WE, dp, atol=1e-12)
+        assert new.pitch_rad - start.pitch_rad == pytest.approx(dpitch)
+    for name, sign in (("yaw+", 1.0), ("yaw-", -1.0)):
+        new = apply_action(start, action_index(name), p_WJ, m)
+        assert new.heading_rad(p_WJ) - yaw == pytest.approx(sign * m.yaw_step_rad)
+        assert np.linalg.norm(new.p_WE[:2] - p_WJ[:2]) == pytest.approx(r)
+        assert new.p_WE[2] == start.p_WE[2]
+    with pytest.raises(ValueError, match="unknown action"):
+        action_index("jump")
+
+
+def test_each_action_moves_the_simulated_end_effector_as_labelled():
+    """From a partly lifted peg, each move's measured displacement follows its label."""
+    env = env_of("vertical")
+    task = unwrap_task(env)
+    m = task.config.motion
+    for a, name in enumerate(ACTIONS):
+        obs0, _ = env.reset(seed=0)
+        for _ in range(2):
+            obs0, *_ = env.step(action_index("z+"))
+        obs1, *_ = env.step(a)
+        d = obs1 - obs0  # [cm] in the start's heading frame, pitch and yaw [rad]
+        axis = {"x": 0, "z": 2, "pitch": 3, "yaw": 4}[name[:-1]]
+        sign = 1.0 if name.endswith("+") else -1.0
+        full = 100 * m.step_m if axis in (0, 2) else (
+            m.pitch_step_rad if axis == 3 else m.yaw_step_rad)
+        assert sign * d[axis] > 0.5 * full, (name, d[:5])
+        others = [i for i in (0, 2) if i != axis]
+        assert all(abs(d[i]) < 0.5 * 100 * m.step_m for i in others), (name, d[:5])
+
+
+def test_reward_branches():
+    cfg = ExtractionConfig()
+    p0 = np.array([0.09, 0.09])
+    terms = reward_terms(success=True, pressure=p0 + 0.3, pressure0=p0, dz_m=0.0, config=cfg)
+    assert terms["reward"] == 1.0                                           # (c)
+    terms = reward_terms(success=False, pressure=p0 + [0.0, 0.06], pressure0=p0, dz_m=0.005,
+                         config=cfg)
+    assert terms["reward"] == -0.5 and terms["rubbing"] == 1.0              # (a)
+    terms = reward_terms(success=False, pressure=p0 + 0.01, pressure0=p0, dz_m=0.005, config=cfg)
+    assert terms["reward"] == pytest.approx(cfg.height_reward)              # (b) up
+    terms = reward_terms(success=False, pressure=p0, pressure0=p0, dz_m=-0.0025, config=cfg)
+    assert terms["reward"] == pytest.approx(-0.5 * cfg.height_reward)       # (b) down
+
+
+def test_rubbing_against_the_wall_is_penalised_in_simulation():
+    """Turning the arm pushes the peg sideways into the wall: the pads' pressures move."""
+    env = env_of("vertical")
+    env.reset(seed=0)
+    rewards, info = run(env, lambda t: action_index("yaw+"), 3)
+    assert -0.5 in rewards and info["pressure_change"] > 0.05
+    env.reset(seed=0)
+    rewards, _ = run(env, lambda t: action_index("z+"), 2)
+    assert rewards == [pytest.approx(0.1, abs=0.02)] * 2
+
+
+def test_registered_env_passes_the_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("drake_tacto/PegExtraction-v0", peg="vertical")
+    assert env.spec.max_episode_steps == 40
+    check_env(env.unwrapped, skip_render_check=True)
+    obs_a, _ = env.reset(seed=3)
+    obs_b, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    assert env.observation_space.contains(obs_a)
