@@ -13,7 +13,7 @@ spelled out in :class:`TrainConfig`. Outputs under ``out_dir``:
 - ``tensorboard/``: SB3's TensorBoard logs plus ``grasp/success_rate`` and
   ``grasp/attempts``;
 - ``final_model.zip`` and ``learning_curves.png`` (reward and steps per episode with
-  50-episode moving averages, the thesis' figure);
+  50-episode moving averages, the thesis' figure; redrawn at every checkpoint);
 - ``train_summary.json``: wall time, attempts, attempts per second.
 
 Loading (:func:`load_model`) validates the file and the spaces and raises
@@ -230,6 +230,9 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, start_steps: int) -> list[Any]:
                 self.last = self.model.num_timesteps
                 save_model(self.model, out_dir / "checkpoints" /
                            f"ppo_{self.model.num_timesteps}_steps.zip")
+                episodes = out_dir / "episodes.csv"
+                if episodes.exists():  # curves so far (flushed at each rollout end)
+                    plot_learning_curves(episodes, out_dir / "learning_curves.png")
             return True
 
     return [Progress(), Episodes(), Checkpoints()]

@@ -1,4 +1,4 @@
-"""``drake-tacto grasp train | evaluate | replay``: the chapter 3 experiment's commands."""
+"""``drake-tacto grasp train | evaluate | replay | plot``: the chapter 3 experiment's commands."""
 
 from __future__ import annotations
 
@@ -73,8 +73,18 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from drake_tacto.learning.grasp import plot_learning_curves
+
+    episodes = Path(args.run) / "episodes.csv"
+    if not episodes.is_file():
+        raise FileNotFoundError(f"{episodes}: no episode log (run `grasp train` first)")
+    print(f"wrote {plot_learning_curves(episodes, Path(args.run) / 'learning_curves.png')}")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Adds ``grasp`` with ``train``, ``evaluate`` and ``replay``."""
+    """Adds ``grasp`` with ``train``, ``evaluate``, ``replay`` and ``plot``."""
     grasp = subparsers.add_parser("grasp", help="grasp approach under positional uncertainty "
                                   "(thesis chapter 3)")
     sub = grasp.add_subparsers(dest="grasp_command", required=True)
@@ -117,3 +127,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=200000)
     _add_env_options(p)
     p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("plot", help="learning curves of a (running) training folder")
+    p.add_argument("run", type=Path, nargs="?", default=Path("runs/grasp"))
+    p.set_defaults(func=_cmd_plot)
