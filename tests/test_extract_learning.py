@@ -1,0 +1,217 @@
+"""Demonstration files, pretraining, the DQN initialised from it, a short DQN run, the CLI,
+teleoperation through a key source, deployment in the Diagram, simulation failures."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from drake_tacto.cli import main
+from drake_tacto.envs.extract import OBS_SIZE, unwrap_task
+from drake_tacto.learning.extract_demos import (
+    FORMAT,
+    DemoError,
+    Demonstration,
+    load_demo,
+    save_demo,
+    scripted_demo,
+    teleoperate,
+)
+from drake_tacto.learning.extract_motion import ACTIONS
+from drake_tacto.learning.extract_pretrain import (
+    PretrainConfig,
+    init_q_network,
+    load_pretrained,
+    make_dqn,
+    pretrain,
+    save_pretrained,
+)
+from drake_tacto.learning.extract_train import EpisodeTracker, make_train_env, pretraining_pegs
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+
+def synthetic_demo(T: int = 12, seed: int = 0, peg: str = "vertical") -> Demonstration:
+    """A demonstration whose action is a function of the observation (learnable)."""
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(T, OBS_SIZE))
+    actions = [ACTIONS[int(i)] for i in np.where(obs[:, 0] > 0, 2, 1)]
+    return Demonstration(peg=peg, orientation_deg=0.0, source="scripted", seed=seed,
+                         success=True, actions=actions, t_s=np.arange(T) * 0.1,
+                         p_WE_m=rng.normal(size=(T, 3)), quat_WE=np.tile([1.0, 0, 0, 0], (T, 1)),
+                         pressure=obs[:, 5:7], delta_q=obs[:, 7:15].reshape(T, 2, 4),
+                         observation=obs)
+
+
+def test_demo_round_trip_is_exact_and_pickle_free(tmp_path):
+    demo = synthetic_demo()
+    path = save_demo(demo, tmp_path / "d.npz")
+    with np.load(path, allow_pickle=False) as z:
+        assert str(z["format"]) == FORMAT and z["keys"][0].startswith("Key")
+    back = load_demo(path)
+    assert back.actions == demo.actions
+    np.testing.assert_array_equal(back.observation, demo.observation)
+    np.testing.assert_array_equal(back.delta_q, demo.delta_q)
+    assert not list(tmp_path.glob(".*tmp"))  # written through a temporary file
+
+
+def _write_raw(path, **changes):
+    demo = synthetic_demo()
+    save_demo(demo, path)
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)
+    for k in [k for k, v in changes.items() if v is None]:
+        del arrays[k]
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.mark.parametrize("changes, key, text", [
+    ({"actions": np.array(["z+"] * 11 + ["jump"])}, "actions", "unknown action"),
+    ({"observation": np.zeros((12, 14))}, "observation", "shape"),
+    ({"delta_q": np.zeros((12, 2, 3))}, "delta_q", "shape"),
+    ({"actions": np.array([], dtype=str)}, "actions", "no steps"),
+    ({"pressure": None}, "pressure", "missing"),
+    ({"pressure": np.full((12, 2), np.nan)}, "pressure", "finite"),
+    ({"format": np.array("something/else")}, "format", "expected"),
+])
+def test_bad_demonstration_files_give_clear_errors(tmp_path, changes, key, text):
+    path = _write_raw(tmp_path / "bad.npz", **changes)
+    with pytest.raises(DemoError) as err:
+        load_demo(path)
+    assert str(path) in str(err.value) and f"'{key}'" in str(err.value) and text in str(err.value)
+
+
+def test_object_arrays_are_refused_without_unpickling(tmp_path):
+    path = tmp_path / "pickled.npz"
+    arrays = {"format": np.array(FORMAT), "actions": np.array([{"a": 1}], dtype=object)}
+    np.savez(path, **arrays)
+    with pytest.raises(DemoError, match="not a readable npz|'actions'"):
+        load_demo(path)
+    with pytest.raises(DemoError, match="not found"):
+        load_demo(tmp_path / "missing.npz")
+
+
+def test_pretraining_lowers_its_loss_and_round_trips(tmp_path):
+    demos = [synthetic_demo(seed=s) for s in range(4)]
+    result = pretrain(demos, PretrainConfig(epochs=150, seed=0))
+    assert result.losses[-1] < 0.6 * result.losses[0]
+    assert result.accuracy > 0.8
+    path = save_pretrained(result, tmp_path / "net")
+    net = load_pretrained(path)
+    x = torch.from_numpy(demos[0].observation.astype(np.float32))
+    torch.testing.assert_close(net(x), result.net(x), rtol=0, atol=0)
+    torch.testing.assert_close(net.proba(x).sum(dim=1), torch.ones(len(x)))
+    with pytest.raises(ValueError, match="at least one"):
+        pretrain([])
+
+
+class _SpacesOnly(gym.Env):
+    """The extraction env's spaces without the simulation (for network-shape tests)."""
+
+    observation_space = gym.spaces.Box(-20, 20, (OBS_SIZE,), np.float32)
+    action_space = gym.spaces.Discrete(len(ACTIONS))
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(OBS_SIZE, np.float32), {}
+
+    def step(self, action):
+        return np.zeros(OBS_SIZE, np.float32), 0.0, True, False, {}
+
+
+def test_q_network_after_initialisation_equals_the_pretrained_network():
+    net = pretrain([synthetic_demo(seed=s) for s in range(2)], PretrainConfig(epochs=5)).net
+    model = make_dqn(_SpacesOnly(), pretrained=net, total_timesteps=1000, seed=0)
+    x = torch.randn(64, OBS_SIZE, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        q, q_target, logits = model.policy.q_net(x), model.policy.q_net_target(x), net(x)
+    torch.testing.assert_close(q, logits, rtol=0, atol=0)
+    torch.testing.assert_close(q_target, logits, rtol=0, atol=0)
+    assert torch.equal(q.argmax(1), net.proba(x).argmax(1))
+    actions, _ = model.predict(x.numpy(), deterministic=True)
+    np.testing.assert_array_equal(actions, logits.argmax(1).numpy())
+    # The thesis' exploration: 200 steps from scratch, 50 when pretrained.
+    assert model.exploration_fraction * 1000 == pytest.approx(50)
+    scratch = make_dqn(_SpacesOnly(), pretrained=None, total_timesteps=1000, seed=0)
+    assert scratch.exploration_fraction * 1000 == pytest.approx(200)
+    assert (scratch.batch_size, scratch.train_freq.frequency, scratch.target_update_interval,
+            scratch.gamma) == (32, 4, 8, 0.75)
+    init_q_network(scratch, net)
+    with torch.no_grad():
+        torch.testing.assert_close(scratch.policy.q_net(x), logits, rtol=0, atol=0)
+    assert pretraining_pegs("slanted", "other_two") == ["vertical", "curved"]
+
+
+def test_scripted_demo_pretrain_dqn_end_to_end_with_a_failure_and_deployment(tmp_path):
+    """Record one demonstration, pretrain, train a DQN over a simulation failure, deploy."""
+    from drake_tacto.learning.extract_deploy import build_deployed, run_deployed
+
+    torch.set_num_threads(1)
+    demo = scripted_demo("vertical", 0.0, seed=1)
+    assert demo.success and demo.n_steps < 32
+    net = pretrain([demo], PretrainConfig(epochs=60, seed=0)).net
+    env = make_train_env("vertical")
+    task = unwrap_task(env)
+    original, calls = task.advance, {"n": 0}
+
+    def flaky_advance(*args):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise RuntimeError("simulated solver failure")
+        return original(*args)
+
+    task.advance = flaky_advance
+    model = make_dqn(env, pretrained=net, total_timesteps=60, seed=0,
+                     tensorboard_log=str(tmp_path / "tb"))
+    tracker = EpisodeTracker(total_timesteps=60, progress=False)
+    model.learn(total_timesteps=60, callback=tracker)
+    assert model.num_timesteps == 60 and tracker.failures == 1  # truncated, training went on
+    assert tracker.episodes >= 2 and list((tmp_path / "tb").iterdir())
+    model.save(tmp_path / "dqn.zip")
+
+    simulator, h = build_deployed(model, "vertical", seed=1)
+    obs, _ = make_train_env("vertical").reset(seed=1)
+    controller_obs = h["controller"].GetOutputPort("observation").Eval(
+        h["controller"].GetMyContextFromRoot(simulator.get_context()))
+    np.testing.assert_allclose(controller_obs, obs, atol=1e-5)
+    outcome = run_deployed(simulator, h, max_steps=3)
+    action = h["policy"].GetOutputPort("action").Eval(
+        h["policy"].GetMyContextFromRoot(simulator.get_context()))
+    assert 0 <= int(action[0]) < len(ACTIONS) and outcome["steps"] == 3
+
+
+def test_cli_pretrain_and_a_bad_file(tmp_path, capsys):
+    demos = tmp_path / "demos"
+    for s in range(2):
+        save_demo(synthetic_demo(seed=s), demos / f"v_{s}.npz")
+    out = tmp_path / "net"
+    assert main(["extract", "pretrain", "--demos", str(demos), "--epochs", "5",
+                 "--out", str(out)]) == 0
+    assert out.with_suffix(".safetensors").is_file() and out.with_suffix(".json").is_file()
+    _write_raw(demos / "v_bad.npz", actions=np.array(["z+"] * 11 + ["fly"]))
+    assert main(["extract", "pretrain", "--demos", str(demos), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "v_bad.npz" in err and "'actions'" in err and "fly" in err
+
+
+class _ScriptedKeys:
+    """Key presses as the browser would deliver them, poll by poll."""
+
+    def __init__(self, polls):
+        self.polls = list(polls)
+
+    def poll(self):
+        return self.polls.pop(0) if self.polls else ["stop"]
+
+
+def test_teleoperation_records_each_key_press(tmp_path):
+    path = teleoperate("vertical", 0.0, tmp_path / "teleop.npz", seed=0,
+                       keys=_ScriptedKeys([["z+"], [], ["z+", "x+"], ["stop"]]),
+                       sleep=lambda s: None)
+    demo = load_demo(path)
+    assert demo.source == "teleop" and demo.actions == ["z+", "z+", "x+"]
+    assert demo.t_s[1] > demo.t_s[0] and demo.p_WE_m[1, 2] > demo.p_WE_m[0, 2]
