@@ -215,3 +215,20 @@ def test_teleoperation_records_each_key_press(tmp_path):
     demo = load_demo(path)
     assert demo.source == "teleop" and demo.actions == ["z+", "z+", "x+"]
     assert demo.t_s[1] > demo.t_s[0] and demo.p_WE_m[1, 2] > demo.p_WE_m[0, 2]
+
+
+def test_training_writes_checkpoints_and_resumes(tmp_path):
+    from drake_tacto.learning.extract_train import train
+
+    torch.set_num_threads(1)
+    model, tracker = train("vertical", pretrained=None, total_timesteps=24, seed=0,
+                           out_dir=tmp_path, checkpoint_every=12, progress=False)
+    assert (tmp_path / "checkpoints" / "dqn_24_steps.zip").is_file()
+    assert (tmp_path / "checkpoints" / "dqn_replay_buffer_24_steps.pkl").is_file()
+    assert (tmp_path / "dqn_final.zip").is_file() and list((tmp_path / "tb").iterdir())
+    resumed, _ = train("vertical", pretrained=None, total_timesteps=12, seed=0,
+                       out_dir=tmp_path, resume=True, checkpoint_every=12, progress=False)
+    assert resumed.num_timesteps == 36 and resumed.replay_buffer.size() > 24  # buffer kept
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train("vertical", pretrained=None, total_timesteps=4, seed=0,
+              out_dir=tmp_path / "empty", resume=True, progress=False)
