@@ -102,7 +102,7 @@ class Scene:
             skin = self.plant.GetBodyByName(mod.skin_body_name, mod.instance)
             self.plant.SetFreeBodyPose(pc, skin, rest)
             self.plant.SetFreeBodySpatialVelocity(
-                skin, _zero_spatial_velocity(), pc)
+                context=pc, body=skin, V_JpJc=_zero_spatial_velocity())
 
     def port_names(self) -> tuple[list[str], list[str]]:
         """Names of the exported (input, output) ports."""
