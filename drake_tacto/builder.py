@@ -27,9 +27,9 @@ out ``plant.state``        —       full plant state
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
 from pydrake.geometry import (
     CollisionFilterDeclaration,
     GeometrySet,
@@ -39,6 +39,7 @@ from pydrake.geometry import (
     Role,
     SceneGraph,
 )
+from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.parsing import ModelDirectives, Parser, ProcessModelDirectives
 from pydrake.multibody.plant import (
     AddMultibodyPlant,
@@ -59,6 +60,7 @@ from drake_tacto.systems.controllers import (
     add_tendon_drive,
     set_jaw_force_limit,
 )
+from drake_tacto.systems.madgwick import MadgwickFilter
 from drake_tacto.systems.tactile import (
     TactileModuleHandles,
     TactileSensorBank,
@@ -76,7 +78,7 @@ class Scene:
     scene_graph: SceneGraph
     modules: list[TactileModuleHandles]
     sensors: TactileSensorBank | None = None
-    filters: object | None = None
+    filters: MadgwickFilter | None = None
     meshcat: Meshcat | None = None
     instances: dict[str, ModelInstanceIndex] = field(default_factory=dict)
     logger: object | None = None
@@ -102,19 +104,13 @@ class Scene:
             skin = self.plant.GetBodyByName(mod.skin_body_name, mod.instance)
             self.plant.SetFreeBodyPose(pc, skin, rest)
             self.plant.SetFreeBodySpatialVelocity(
-                context=pc, body=skin, V_JpJc=_zero_spatial_velocity())
+                context=pc, body=skin, V_JpJc=SpatialVelocity.Zero())
 
     def port_names(self) -> tuple[list[str], list[str]]:
         """Names of the exported (input, output) ports."""
         d = self.diagram
         return ([d.get_input_port(i).get_name() for i in range(d.num_input_ports())],
                 [d.get_output_port(i).get_name() for i in range(d.num_output_ports())])
-
-
-def _zero_spatial_velocity():  # noqa: ANN202
-    from pydrake.multibody.math import SpatialVelocity
-
-    return SpatialVelocity(np.zeros(3), np.zeros(3))
 
 
 def _model_instance(plant: MultibodyPlant, name: str, key: str, source: str) -> ModelInstanceIndex:
@@ -176,12 +172,7 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
     _rest_skins_by_default(plant, modules)
     _filter_skin_mount_collisions(plant, scene_graph, modules)
 
-    def export_in(port, name: str) -> None:  # noqa: ANN001
-        builder.ExportInput(port, name)
-
-    def export_out(port, name: str) -> None:  # noqa: ANN001
-        builder.ExportOutput(port, name)
-
+    export_in, export_out = builder.ExportInput, builder.ExportOutput
     if arm is not None:
         q_cmd, g_cmd, efforts, forces = add_arm_position_control(builder, plant, arm)
         export_in(q_cmd, "arm.q_cmd")
@@ -219,9 +210,7 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
 
 
 def _add_filters(builder: DiagramBuilder, scenario: Scenario, bank: TactileSensorBank,
-                 modules: list[TactileModuleHandles], export_out) -> object:  # noqa: ANN001
-    from drake_tacto.systems.madgwick import MadgwickFilter
-
+                 modules: list[TactileModuleHandles], export_out: Callable) -> MadgwickFilter:
     n = len(modules)
     filters = builder.AddNamedSystem("madgwick", MadgwickFilter(
         n_modules=n, max_samples=bank.marg_layout.max_samples,
