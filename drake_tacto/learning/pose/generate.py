@@ -54,10 +54,12 @@ class OperatorConfig:
     """Amplitude of the hand's tremor [rad]."""
     tremor_hz: list[float] = field(default_factory=lambda: [3.0, 7.0])
     """Range of the tremor frequency [Hz]."""
-    axis_offset_m: list[float] = field(default_factory=lambda: [0.006, 0.012])
-    """Range of the distance between the hand's turning axis and the object's axis [m]
-    (drawn per run, in a random direction): turning about an offset axis shifts the object
-    between the fingers."""
+    axis_offset_m: list[float] = field(default_factory=lambda: [0.008, 0.012])
+    """Range of the distance between the hand's turning axis and the object's axis [m],
+    drawn per run: turning about an offset axis shifts the object between the fingers."""
+    axis_direction_rad: list[float] = field(default_factory=lambda: [-0.3, 0.3])
+    """Range of the offset's direction in the object frame [rad] (0: toward the fingertips;
+    a person's grip habit is consistent, so the direction varies little between runs)."""
 
 
 @dataclass
@@ -176,7 +178,7 @@ def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator
     """Scene + operator profile + pressure grasp controller + sample and pose logs."""
     scenario = _object_scenario(config, object_name)
     offset = rng.uniform(*config.operator.axis_offset_m)
-    direction = rng.uniform(0.0, 2.0 * math.pi)
+    direction = rng.uniform(*config.operator.axis_direction_rad)
     scenario.operator.axis_offset_m = [offset * math.cos(direction), offset * math.sin(direction)]
     duration = duration_s or config.grasp.settle_s + config.frames / config.camera.rate_hz + 0.1
     builder = DiagramBuilder()
