@@ -12,7 +12,8 @@ Action             Box([-1], [1]) float32: correction a; the next target is
                    ``y_{i+1} = y_i + step_m * a`` along the tangential axis (thesis step
                    algorithm; ``step_m`` default 0.04 m, see "Defaults" below). Out-of-range
                    values are clipped (``info["action_clipped"]``); NaN or inf raise
-                   ValueError. The target stays within ``max_offset_m`` of the estimate.
+                   ValueError. The target stays within ``max_offset_m`` of the estimate
+                   and within the workspace, |y| <= ``workspace_y_m``.
 Observation        Box float32 (12), the sensors at the grasp moment (end of the close
                    phase) of the last attempt; at reset the no-contact values:
                    [0:4] joint efforts j1..j4 [N·m] (``arm.efforts_Nm``);
@@ -110,6 +111,8 @@ class GraspConfig:
     """Target correction per unit action [m] (thesis: 0.005; see the module docstring)."""
     max_offset_m: float = 0.08
     """The target stays within this distance of the camera estimate [m]."""
+    workspace_y_m: float = 0.12
+    """... and within |y| <= this [m] (the jaws-down IK reaches about 0.14 m at x = 0.16)."""
     object_xy_m: tuple[float, float] = (0.16, 0.0)
     """Nominal cuboid position on the table [m]."""
     object_jitter_m: float = 0.005
@@ -355,8 +358,11 @@ class GraspAttemptSequencer(LeafSystem):
         key = (round(y_m, 4), round(z_m, 4))
         if key not in self._ik_cache:
             p = np.array([self.x_target_m, key[0], key[1]])
-            self._ik_cache[key] = solve_arm_ik(self.scene.plant, self._arm, p,
-                                               JAWS_DOWN_PITCH_RAD, q_seed=q_seed)
+            try:
+                self._ik_cache[key] = solve_arm_ik(self.scene.plant, self._arm, p,
+                                                   JAWS_DOWN_PITCH_RAD, q_seed=q_seed)
+            except ValueError as err:  # a simulation failure for the env: truncate
+                raise RuntimeError(f"GraspAttemptSequencer: {err}") from None
         return self._ik_cache[key]
 
     # -- the periodic update
@@ -417,6 +423,7 @@ class GraspAttemptSequencer(LeafSystem):
         a = float(np.clip(np.nan_to_num(self._action.Eval(context)[0]), -1.0, 1.0))
         y = mem[_Y_TARGET] + c.step_m * a  # the first attempt starts at the estimate
         y = float(np.clip(y, mem[_Y_EST] - c.max_offset_m, mem[_Y_EST] + c.max_offset_m))
+        y = float(np.clip(y, -c.workspace_y_m, c.workspace_y_m))
         mem[_Y_TARGET] = y
         mem[_N] += 1
         mem[_GUARD] = 0.0
