@@ -32,7 +32,7 @@ operator:
   model: object
   body: body
   torsion_stiffness_Nm_rad: 2.0
-  torsion_damping_Nms_rad: 0.02
+  torsion_damping_Nms_rad: 0.005
   force_stiffness_N_m: 200.0
   force_damping_Ns_m: 2.0
 duration_s: 3.0

@@ -119,12 +119,13 @@ def add_operator_hand(plant: MultibodyPlant, object_instance: ModelInstanceIndex
     X_WO = plant.GetDefaultFloatingBaseBodyPose(body)
     X_OJ = RigidTransform([*config.axis_offset_m, 0.0])
     hand_instance = plant.AddModelInstance("operator")
+    # A person's hand and forearm: heavy next to the grip's explicit (bushing) damping.
     hand = plant.AddRigidBody("hand", hand_instance, SpatialInertia(
-        0.02, np.zeros(3), UnitInertia.SolidCylinder(0.02, 0.02, [0.0, 0.0, 1.0])))
+        0.5, np.zeros(3), UnitInertia.SolidCylinder(0.05, 0.1, [0.0, 0.0, 1.0])))
     axis = plant.AddFrame(FixedOffsetFrame("axis", plant.world_frame(), X_WO @ X_OJ,
                                            hand_instance))
     joint = plant.AddJoint(RevoluteJoint("yaw", axis, hand.body_frame(), [0.0, 0.0, 1.0]))
-    plant.AddJointActuator("yaw", joint).set_controller_gains(PdControllerGains(p=50.0, d=0.5))
+    plant.AddJointActuator("yaw", joint).set_controller_gains(PdControllerGains(p=200.0, d=4.0))
     grip = plant.AddFrame(FixedOffsetFrame("grip", hand.body_frame(), X_OJ.inverse(),
                                            hand_instance))
     k_t, c_t = config.torsion_stiffness_Nm_rad, config.torsion_damping_Nms_rad
