@@ -7,6 +7,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import drake_tacto.envs  # noqa: F401 (registration)
+import drake_tacto.envs.grasp as grasp_module
 from drake_tacto.envs.grasp import (
     GraspApproachEnv,
     GraspConfig,
@@ -103,27 +104,39 @@ def test_seed_determinism_and_clipping(env):
         assert info["action_clipped"]
 
 
-def test_bad_actions_and_truncation(env):
+def test_bad_actions_and_truncation(env, monkeypatch):
     env.reset(seed=1)
     for bad in (np.array([np.nan], dtype=np.float32), np.array([np.inf], dtype=np.float32)):
         with pytest.raises(ValueError):
             env.step(bad)
     _, _, _, _, info = env.step(np.array([3.0], dtype=np.float32))
     assert info["action_clipped"]
-    # A failure inside the step (here the IK) truncates with the reason in info.
+    # A failure inside the step (here the IK, unreachable) truncates with the reason in
+    # info; the env works again after a reset.
     seq = env.unwrapped.task.systems.sequencer
-    original = seq.arm_q
+    cache = dict(seq._ik_cache)
 
-    def broken(*args, **kwargs):
-        raise RuntimeError("IK solver crashed")
+    def unreachable(*args, **kwargs):
+        raise ValueError("no arm configuration reaches p_WE (injected)")
 
-    seq.arm_q = broken
+    monkeypatch.setattr(grasp_module, "solve_arm_ik", unreachable)
+    seq._ik_cache.clear()
     try:
         env.reset(seed=2)
         _, reward, terminated, truncated, info = env.step(np.zeros(1, dtype=np.float32))
     finally:
-        seq.arm_q = original
+        monkeypatch.undo()
+        seq._ik_cache.update(cache)
     assert truncated and not terminated and reward == 0.0
-    assert "IK solver crashed" in info["failure"]
-    env.reset(seed=3)  # and the env works again after a reset
+    assert "injected" in info["failure"]
+    env.reset(seed=3)
     env.step(np.zeros(1, dtype=np.float32))
+
+
+def test_targets_stay_in_the_workspace():
+    e = GraspApproachEnv(error_mean_m=-0.075, error_std_m=0.0, object_jitter_m=0.0,
+                         sensor_noise=False)
+    e.reset(seed=0)
+    for _ in range(2):
+        _, _, _, truncated, info = e.step(np.array([-1.0], dtype=np.float32))
+        assert not truncated and info["y_target_m"] >= -CONFIG.workspace_y_m
