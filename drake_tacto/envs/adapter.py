@@ -197,7 +197,7 @@ class DrakeTaskEnv(gym.Env):
     def _observe(self, context: Context) -> np.ndarray:
         observation = self.task.observe(self.simulator, context)
         dtype = getattr(self.observation_space, "dtype", None)
-        return np.asarray(observation, dtype=dtype)
+        return np.array(observation, dtype=dtype)  # a new array each step
 
     def _validate(self, action: Any) -> tuple[Any, bool]:
         """Returns (action ready for the task, whether it was clipped)."""
