@@ -169,7 +169,7 @@ class DrakeTaskEnv(gym.Env):
         except RuntimeError as err:
             self._failed = True
             info = {"failure": str(err), "failure_time_s": context.get_time()}
-            return self._last_observation, 0.0, False, True, info
+            return self._last_observation.copy(), 0.0, False, True, info
         reached_end = status is not None and (
             status.reason() == SimulatorStatus.ReturnReason.kReachedTerminationCondition
         )
