@@ -1,5 +1,6 @@
 """Grasp learning: a tiny PPO run end to end, checkpoints, the policy as a Drake system."""
 
+import json
 import zipfile
 
 import gymnasium as gym
@@ -34,11 +35,13 @@ def test_short_ppo_run_and_resume(run_dir):
     assert (run_dir / "final_model.zip").is_file()
     assert (run_dir / "learning_curves.png").is_file()
     assert latest_checkpoint(run_dir).name == "ppo_8_steps.zip"
+    sidecar = json.loads((run_dir / "checkpoints" / "ppo_8_steps.json").read_text())
     cfg = TrainConfig(total_timesteps=12, n_envs=1, n_steps=4, batch_size=4, n_epochs=1,
                       checkpoint_every=4)
     summary = train(cfg, run_dir)  # resumes from ppo_8_steps.zip
     assert summary["resumed_from"].endswith("ppo_8_steps.zip")
     assert summary["attempts"] == 12
+    assert summary["wall_time_total_s"] >= sidecar["wall_time_total_s"] + summary["wall_time_s"] - 0.2
 
 
 def test_bad_checkpoints(run_dir, tmp_path):

@@ -6,8 +6,9 @@ Training (:func:`train`): stable-baselines3 PPO, ``MlpPolicy`` with two hidden l
 ``n_envs`` SubprocVecEnv workers (one process per core). The rest are SB3's defaults,
 spelled out in :class:`TrainConfig`. Outputs under ``out_dir``:
 
-- ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every`` attempts; a new run in
-  the same folder resumes from the newest one (``resume=True``);
+- ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every`` attempts (with a
+  ``.json`` sidecar: training wall time so far); a new run in the same folder resumes from
+  the newest one (``resume=True``);
 - ``episodes.csv``: one row per finished episode (appended, so it survives a resume):
   total steps, worker, reward, attempts, success, reason;
 - ``tensorboard/``: SB3's TensorBoard logs plus ``grasp/success_rate`` and
@@ -164,7 +165,7 @@ def _same_box(a: gym.Space, b: gym.Space) -> bool:
     return (a.shape == b.shape and np.allclose(a.low, b.low) and np.allclose(a.high, b.high))
 
 
-def _callbacks(cfg: TrainConfig, out_dir: Path, start_steps: int) -> list[Any]:
+def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) -> list[Any]:
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
@@ -228,8 +229,12 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, start_steps: int) -> list[Any]:
         def _on_step(self) -> bool:
             if self.model.num_timesteps - self.last >= cfg.checkpoint_every:
                 self.last = self.model.num_timesteps
-                save_model(self.model, out_dir / "checkpoints" /
-                           f"ppo_{self.model.num_timesteps}_steps.zip")
+                path = save_model(self.model, out_dir / "checkpoints" /
+                                  f"ppo_{self.model.num_timesteps}_steps.zip")
+                wall = prior_wall_s + time.perf_counter() - t0  # survives a crash
+                write_atomically(path.with_suffix(".json"), json.dumps(
+                    {"attempts": int(self.model.num_timesteps),
+                     "wall_time_total_s": round(wall, 1)}))
                 episodes = out_dir / "episodes.csv"
                 if episodes.exists():  # curves so far (flushed at each rollout end)
                     plot_learning_curves(episodes, out_dir / "learning_curves.png")
@@ -279,8 +284,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict
         write_atomically(out_dir / "train_config.json", json.dumps(asdict(cfg), indent=2))
         remaining = cfg.total_timesteps - model.num_timesteps
         t0, steps0 = time.perf_counter(), model.num_timesteps
+        prior_wall = _prior_wall_time(checkpoint)
         if remaining > 0:
-            model.learn(remaining, callback=_callbacks(cfg, out_dir, start),
+            model.learn(remaining, callback=_callbacks(cfg, out_dir, prior_wall, t0),
                         reset_num_timesteps=False, tb_log_name="ppo")
         wall = time.perf_counter() - t0
         save_model(model, out_dir / "final_model.zip")
@@ -291,16 +297,18 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict
                "wall_time_s": round(wall, 1),
                "attempts_per_s": round(done / wall, 3) if wall > 0 else None,
                "n_envs": cfg.n_envs, "resumed_from": str(checkpoint) if checkpoint else None}
-    previous = out_dir / "train_summary.json"
-    if checkpoint is not None and previous.exists():
-        summary["wall_time_total_s"] = round(
-            json.loads(previous.read_text()).get("wall_time_total_s", 0.0) + wall, 1)
-    else:
-        summary["wall_time_total_s"] = summary["wall_time_s"]
-    write_atomically(previous, json.dumps(summary, indent=2))
+    summary["wall_time_total_s"] = round(prior_wall + wall, 1)
+    write_atomically(out_dir / "train_summary.json", json.dumps(summary, indent=2))
     if (out_dir / "episodes.csv").exists():
         plot_learning_curves(out_dir / "episodes.csv", out_dir / "learning_curves.png")
     return summary
+
+
+def _prior_wall_time(checkpoint: Path | None) -> float:
+    """Training wall time [s] up to ``checkpoint`` (its JSON sidecar; 0 if none)."""
+    if checkpoint is None or not checkpoint.with_suffix(".json").exists():
+        return 0.0
+    return float(json.loads(checkpoint.with_suffix(".json").read_text())["wall_time_total_s"])
 
 
 def moving_average(values: np.ndarray, window: int = 50) -> np.ndarray:
