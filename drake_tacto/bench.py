@@ -1,7 +1,8 @@
 """Real-time factors of every scene, bare plant against plant with all sensing systems.
 
 Both configurations of a scene run the scene's own input profiles, interleaved, in one
-process pinned to one core; the figure is the median of ``repeats`` runs. Results replace
+process pinned to one core; the figure is the best of ``repeats`` runs (the least disturbed
+by other work on a shared machine, as timeit does), the median is reported beside it. Results replace
 the ``sim`` section of BENCHMARKS.md (other sections are left alone).
 """
 
@@ -47,7 +48,8 @@ def replace_section(path: Path, name: str, body: str) -> None:
 
 def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
                    out: str | Path = "BENCHMARKS.md") -> dict[str, dict[str, float]]:
-    """Measure and write the table; returns {scene: {"bare": rtf, "full": rtf}}."""
+    """Measure and write the table; returns {scene: {"bare": rtf, "full": rtf, ...}}."""
+    load = os.getloadavg()[0]
     pinned = hasattr(os, "sched_setaffinity")
     if pinned:
         cores = os.sched_getaffinity(0)
@@ -60,21 +62,26 @@ def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
                 for key in times:
                     times[key].append(
                         time_run(name, sensors=key == "full", duration_s=duration_s))
-            results[name] = {k: duration_s / statistics.median(v) for k, v in times.items()}
+            results[name] = {k: duration_s / min(v) for k, v in times.items()}
+            results[name].update({f"{k}_median": duration_s / statistics.median(v)
+                                  for k, v in times.items()})
     finally:
         if pinned:
             os.sched_setaffinity(0, cores)
     rows = ["| scene | real-time factor, bare plant | with tactile sensors + Madgwick | "
-            "sensing overhead |", "|---|---|---|---|"]
+            "sensing overhead | (medians: bare, sensing, overhead) |", "|---|---|---|---|---|"]
     for name, r in results.items():
         overhead = r["bare"] / r["full"] - 1.0
-        rows.append(f"| {name} | {r['bare']:.2f} | {r['full']:.2f} | {100 * overhead:+.1f}% |")
+        med = r["bare_median"] / r["full_median"] - 1.0
+        rows.append(f"| {name} | {r['bare']:.2f} | {r['full']:.2f} | {100 * overhead:+.1f}% | "
+                    f"{r['bare_median']:.2f}, {r['full_median']:.2f}, {100 * med:+.1f}% |")
     body = "\n".join([
         "## Simulation speed (`drake-tacto bench`)",
         "",
-        f"One core, {duration_s:g} s of each scene's default profile, median of {repeats} "
-        f"interleaved runs; {platform.processor() or platform.machine()}, "
-        f"{time.strftime('%Y-%m-%d')}.",
+        f"One core, {duration_s:g} s of each scene's default profile, best of {repeats} "
+        f"interleaved runs (medians in the last column); "
+        f"{platform.processor() or platform.machine()}, {time.strftime('%Y-%m-%d')}, "
+        f"load average before the run {load:.2f}.",
         "Targets: sensing overhead at most 15%; the arm scene at least 5x real time.",
         "",
         *rows,
