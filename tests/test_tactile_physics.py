@@ -22,7 +22,8 @@ def test_no_contact_gives_baseline_pressure_within_noise():
     s = _without_weight(scenario("module_press"))
     _, scene, _ = run(s, 0.6, seed=3)
     baro = scene.logger.baro_array(0)
-    assert 0.6 * 400 * 0.9 < len(baro) < 0.6 * 400 * 1.1
+    span = baro[-1, 0] - baro[0, 0]
+    assert span > 0.4 and len(baro) / span == pytest.approx(400, rel=0.1)
     p = scene.sensors.module_params(3)
     cfg = s.tactile.barometer
     kPa_per_count = (cfg.range_kPa[1] - cfg.range_kPa[0]) / (2 ** cfg.bits - 1)
@@ -42,8 +43,8 @@ def test_pressure_increases_with_known_loads():
         plant_context = scene.plant_context(sim.get_mutable_context())
         scene.plant.GetBodyByName("body", scene.instances["weight"]).SetMass(plant_context, m)
         sim.Initialize()
-        sim.AdvanceTo(0.5)
-        baro = window(scene.logger.baro_array(0), 0.3, 0.5)
+        sim.AdvanceTo(0.8)
+        baro = window(scene.logger.baro_array(0), 0.5, 0.75)
         readings.append(baro[:, 2].mean())
     assert np.all(np.diff(readings) > 0), readings
     # The rise is the structure's sensitivity times the weight (quantisation aside).
@@ -55,9 +56,9 @@ def test_pressure_increases_with_known_loads():
 
 def test_accelerometer_reads_gravity_in_chip_frame_at_rest():
     s = _without_weight(scenario("module_press", noise_free=True))
-    _, scene, _ = run(s, 0.3)
-    marg = window(scene.logger.marg_array(0), 0.1, 0.3)
-    assert len(marg) > 150
+    _, scene, _ = run(s, 0.4)
+    marg = window(scene.logger.marg_array(0), 0.1, 0.35)
+    assert len(marg) > 200
     # Chip z is the module's outward normal, up here: a resting accelerometer reads +g on z.
     np.testing.assert_allclose(marg[:, 1:4].mean(axis=0), [0, 0, GRAVITY_M_S2], atol=0.02)
     assert marg[:, 1:4].std(axis=0).max() < 1e-3

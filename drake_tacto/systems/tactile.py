@@ -111,8 +111,10 @@ class TactileConfig:
 
     barometer: BarometerConfig = field(default_factory=BarometerConfig)
     marg: MargConfig = field(default_factory=MargConfig)
-    update_period_s: float = 0.02
-    """Period of the batched Python update that turns buffered physics into samples [s]."""
+    update_period_s: float = 0.05
+    """Period of the batched Python update that turns buffered physics into samples [s]: the
+    streams are delivered in blocks of this length (each sample keeps its own timestamp).
+    Python callbacks cost ~0.1 ms each, so longer blocks cost less per simulated second."""
     noise_free: bool = False
     """Zero every noise, bias, offset, jitter and rate spread (quantisation stays)."""
 

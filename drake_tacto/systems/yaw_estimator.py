@@ -117,16 +117,19 @@ class _ModelNetwork:
 
 def add_online_yaw_estimator(builder: DiagramBuilder, marg_samples: OutputPort,
                              baro_samples: OutputPort, *, model: object, sensors: object,
-                             label_rate_hz: float = 29.95, lag_s: float = 0.05,
+                             label_rate_hz: float = 29.95, lag_s: float | None = None,
                              ) -> tuple[FeatureWindow, LearnedPolicySystem]:
     """Wire :class:`FeatureWindow` and the model (in a LearnedPolicySystem) to the streams.
 
     ``model`` is a trained :class:`~drake_tacto.learning.pose.models.YawModel`; ``sensors``
     the scene's :class:`~drake_tacto.systems.tactile.TactileSensorBank`. The policy's
-    ``action`` output is the yaw estimate [rad] for the window's label time.
+    ``action`` output is the yaw estimate [rad] for the window's label time, ``lag_s``
+    (default: two sensor periods + 10 ms) behind the simulation time.
     """
     window = model.spec.window
     n_features = model.spec.n_features
+    if lag_s is None:  # the block holding a label's nearest samples reaches the window later
+        lag_s = 2.0 * sensors.update_period_s + 0.01
     if n_features != 10 * sensors.marg_layout.n_modules:
         raise ValueError(f"the model takes {n_features} features; the scene's "
                          f"{sensors.marg_layout.n_modules} modules give "
