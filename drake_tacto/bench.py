@@ -27,9 +27,10 @@ def time_run(scene_name: str, *, sensors: bool, duration_s: float, seed: int = 0
     diagram, _ = build_driven_diagram(scenario, seed=seed, sensors=sensors)
     simulator = Simulator(diagram)
     simulator.Initialize()
-    simulator.AdvanceTo(0.05)
+    warm_up = 0.25  # past the first sensor blocks: numba kernels loaded, caches warm
+    simulator.AdvanceTo(warm_up)
     start = time.perf_counter()
-    simulator.AdvanceTo(0.05 + duration_s)
+    simulator.AdvanceTo(warm_up + duration_s)
     return time.perf_counter() - start
 
 
