@@ -134,7 +134,7 @@ def load_scenario(path: "str | Path") -> Scenario:
     if not path.is_file():
         raise SceneError(f"{path}: scene file not found")
     try:
-        raw = yaml.load(path.read_text(), Loader=_AnyTagLoader)  # noqa: S506 (safe: no objects)
+        raw = yaml.load(path.read_text(), Loader=_AnyTagLoader)  # noqa: S506 (a SafeLoader subclass: builds no objects)
     except yaml.YAMLError as err:
         raise SceneError(f"{path}: not valid YAML: {err}") from None
     if not isinstance(raw, dict):
