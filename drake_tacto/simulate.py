@@ -1,9 +1,7 @@
 """Simulate a scene file: input profiles in, Meshcat HTML replay and Diagram picture out."""
 
-import os
 import shutil
 import subprocess
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +15,7 @@ from pydrake.trajectories import PiecewisePolynomial
 from tqdm import tqdm
 
 from drake_tacto.builder import Scene, build_scene
+from drake_tacto.io import write_atomically
 from drake_tacto.scene import Scenario, SceneError
 from drake_tacto.systems.logger import SampleLogger
 
@@ -35,25 +34,6 @@ class SimulationSummary:
     def line(self) -> str:
         return (f"simulated {self.sim_time_s:.2f} s in {self.wall_time_s:.2f} s wall time "
                 f"(real-time factor {self.real_time_factor:.2f})")
-
-
-def write_atomically(path: str | Path, data: str | bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mode = "wb" if isinstance(data, bytes) else "w"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, mode) as f:
-            f.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def default_inputs(scenario: Scenario) -> dict[str, np.ndarray]:

@@ -34,16 +34,15 @@ a partial one.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
+
+from drake_tacto.io import atomic_write
 
 FORMAT_VERSION = 1
 SOURCES = ("sim", "real")
@@ -194,26 +193,6 @@ def validate_record(record: RunRecord, source: str = "<record>") -> RunRecord:
         for i in range(record.n_modules)
     ]
     return RunRecord(checked[CAMERA_T_KEY], checked[CAMERA_YAW_KEY], modules, meta)
-
-
-def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> None:
-    """Write a file through ``write(fileobj)`` into a temporary file beside ``path``, then
-    ``os.replace`` it onto ``path``. On any failure ``path`` is left as it was."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
 
 
 def write_run(path: str | os.PathLike[str], record: RunRecord, *, compress: bool = False) -> Path:

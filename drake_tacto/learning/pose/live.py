@@ -15,9 +15,10 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Context, LeafSystem
 
+from drake_tacto.io import atomic_write, write_atomically
 from drake_tacto.learning.pose.generate import GenerateConfig, build_rig, camera_labels
 from drake_tacto.learning.pose.models import load_model
-from drake_tacto.simulate import frame_camera, write_atomically
+from drake_tacto.simulate import frame_camera
 from drake_tacto.systems.yaw_estimator import add_online_yaw_estimator
 
 
@@ -127,8 +128,5 @@ def _plot(result: LiveResult, path: Path) -> None:
     ax.set_title(f"online yaw estimate, MAE {np.degrees(result.mae_rad):.2f} deg")
     ax.legend()
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)
-    tmp.replace(path)
