@@ -10,7 +10,9 @@ import pytest
 
 import drake_tacto.envs  # noqa: F401 (registration)
 from drake_tacto.envs.extract import (
+    ORIENTATIONS_DEG,
     ExtractionConfig,
+    PegExtractionTask,
     make_peg_extraction_env,
     reward_terms,
     unwrap_task,
@@ -21,6 +23,7 @@ from drake_tacto.learning.extract_motion import (
     MotionConfig,
     action_index,
     apply_action,
+    target_from_pose,
 )
 from drake_tacto.learning.extract_planner import (
     ChannelPlanner,
@@ -78,6 +81,42 @@ def test_planner_extracts_each_peg_along_its_channel(peg):
     # ... and stayed on the channel's path: both shank points within 5 mm of a path pose
     # (3 mm clearance; a single 5 mm step across a 45° channel is 3.5 mm off its axis).
     assert max(deviations) < 0.005, max(deviations)
+
+
+@pytest.mark.parametrize("peg", ["vertical", "slanted", "curved"])
+def test_extraction_path_is_reachable_at_every_orientation_with_a_pitch_margin(peg):
+    """The arm can follow the whole path, at each of the thesis' orientations, with the jaws
+    one pitch step (5°) off: a hole whose exit lies at the edge of the reach (the slanted one
+    at 0.20 m, pulled out away from the base at 0°) lets one wrong pitch key end every later
+    move in an IK failure, and the peg can never come out."""
+    task = PegExtractionTask(ExtractionConfig(peg=peg))
+    phis = (0.0,) if peg == "vertical" else ORIENTATIONS_DEG
+    for phi in phis:
+        task.build_for(phi)
+        b = task.built
+        grasp = task.grasp_target()
+        X_PE = b.X_WH.inverse() @ grasp.pose(b.commander.p_WJ)
+        q = b.commander.solve(grasp)
+        for dpitch in (-task.config.motion.pitch_step_rad, 0.0, task.config.motion.pitch_step_rad):
+            for s in np.linspace(0.0, 1.0, 11):
+                t = target_from_pose(b.X_WH @ task.spec.peg_pose_on_path(s) @ X_PE,
+                                     b.commander.p_WJ)
+                t = EndEffectorTarget(t.p_WE, t.pitch_rad + dpitch)
+                try:
+                    q = b.commander.solve(t, q_seed=q)
+                except ValueError:
+                    pytest.fail(f"{peg} at {phi}°: path s={s:.1f} out of reach with the jaws "
+                                f"{math.degrees(dpitch):+.0f}° off")
+
+
+def test_experiment_episodes_use_the_demonstrations_orientations():
+    """Pretraining on a peg's demonstrations helps on the orientations they show."""
+    from drake_tacto.learning.extract_demos import thesis_demo_plan
+    from drake_tacto.learning.extract_train import training_orientations
+
+    for peg in ("vertical", "slanted", "curved"):
+        shown = sorted({phi for p, phi, _ in thesis_demo_plan() if p == peg})
+        assert sorted(training_orientations(peg)) == shown
 
 
 @pytest.mark.parametrize("peg", ["slanted", "curved"])

@@ -9,11 +9,13 @@ Starting state
     ``settle_s`` so that the grip and the sensors settle before the first observation.
 
 Hole placement (``orientation_deg`` φ, the thesis' 0°, 45°, 90°, 135°)
-    vertical, slanted: the hole stays ``HOLE_X_M`` in front of the base and turns by φ about
-    its vertical axis (the slanted channel then leans back, diagonally or sideways).
+    vertical, slanted: the hole stays ``PegSpec.hole_x_m`` in front of the base and turns by
+    φ about its vertical axis (at 0° the slanted channel leans toward the arm, so it is
+    pulled out away from the base; at 45° diagonally, at 90° sideways, at 135° diagonally
+    toward the base).
     curved: a 4-DoF arm cannot roll, so it can follow a curved channel only when the bend
     plane contains its base axis: the hole turns by φ *and* moves to azimuth φ on the circle
-    of radius ``HOLE_X_M`` around the base. The channel seen from the arm is the same; the
+    of radius ``hole_x_m`` around the base. The channel seen from the arm is the same; the
     joint angles, the absolute pose and the world-frame ΔQ differ.
 
 Actions: Discrete(8), the moves of :mod:`drake_tacto.learning.extract_motion` (x±, z±,
@@ -79,8 +81,6 @@ from drake_tacto.systems.madgwick import quaternion_delta
 
 ORIENTATIONS_DEG: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0)
 """The thesis' hole orientations [deg]."""
-HOLE_X_M = 0.20
-"""Distance of the hole's mouth from the arm's base axis [m] (as in diagrams/peg_*.yaml)."""
 MODULES = ("module_left", "module_right")
 OBS_SIZE = 15
 #: E sits this far above the mouth in the grasp [m] (the jaw tips 4 mm above the hole).
@@ -132,11 +132,9 @@ class _Built:
 def hole_pose(spec: PegSpec, orientation_deg: float, z_m: float) -> RigidTransform:
     """X_WH of the hole at orientation φ (see the module docstring); ``z_m``: mouth height."""
     phi = math.radians(orientation_deg)
-    if spec.shape == "curved":
-        p = [HOLE_X_M * math.cos(phi), HOLE_X_M * math.sin(phi), z_m]
-    else:
-        p = [HOLE_X_M, 0.0, z_m]
-    # Turn by φ + 180°: at φ = 0 the channel leans toward −x of H, i.e. toward the arm.
+    r = spec.hole_x_m
+    p = [r * math.cos(phi), r * math.sin(phi), z_m] if spec.shape == "curved" else [r, 0.0, z_m]
+    # Turn by φ: at φ = 0 the channel descends toward −x of H = −x of W, i.e. toward the arm.
     return RigidTransform(RotationMatrix.MakeZRotation(phi), p)
 
 
@@ -180,11 +178,15 @@ class PegExtractionTask(Task):
         phi = self.config.orientation_deg
         if phi is None:
             phi = float(ORIENTATIONS_DEG[int(rng.integers(len(ORIENTATIONS_DEG)))])
-        phi = float(phi)
+        return self.build_for(phi).simulator
+
+    def build_for(self, orientation_deg: float) -> _Built:
+        """Build (or take from the cache) the scene at orientation φ and make it current."""
+        phi = float(orientation_deg)
         if phi not in self._cache:
             self._cache[phi] = self._build(phi)
         self.built = self._cache[phi]
-        return self.built.simulator
+        return self.built
 
     def _build(self, phi: float) -> _Built:
         scenario = placed_scenario(self.config.peg, phi)

@@ -6,7 +6,8 @@
 - ``pretrain --demos DIR --pegs P... --out FILE``: the 64-32-16 softmax network.
 - ``train --peg P [--pretrained FILE] --steps N --out DIR [--resume]``: one DQN run with
   checkpoints and TensorBoard logs; ``train --experiment PROFILE --demos DIR --out DIR``:
-  the episodes-to-first-success grid (profiles: thesis, reduced, smoke; resumable).
+  the episodes-to-first-success grid (profiles: thesis, reduced, compact, smoke;
+  resumable).
 - ``evaluate --model ZIP --peg P [--html FILE]``: greedy episodes, and an HTML replay of
   the Q-network driving the scene's Diagram; ``evaluate --results DIR``: table and plots.
 """
@@ -131,7 +132,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--steps", type=int, default=4000, help="environment steps")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
-    t.add_argument("--experiment", choices=["thesis", "reduced", "smoke"], default=None)
+    t.add_argument("--experiment", choices=["thesis", "reduced", "compact", "smoke"], default=None)
     t.add_argument("--demos", type=Path, default=None, help="demonstrations (experiment)")
     t.add_argument("--out", type=Path, required=True)
     t.set_defaults(func=_cmd_train)

@@ -77,6 +77,12 @@ class PegSpec:
     """Vertical lift at the end of the extraction path [m]."""
     density_kg_m3: float = 620.0
     """Effective density of the printed peg (PLA at about 50 % infill) [kg/m³]."""
+    hole_x_m: float = 0.20
+    """Distance of the hole's mouth from the arm's base axis [m]: where the arm can follow
+    the whole extraction path at every orientation with a ±5° pitch margin (a slanted
+    channel leaning toward the arm, orientation 0°, is pulled out *away* from the base: at
+    0.20 m its exit lies 5 mm inside the arm's reach and a 5° pitch error makes it
+    unreachable, so the slanted hole sits at 0.18 m; the curved exit needs 0.20 m)."""
 
     # ------------------------------------------------------------------ shank geometry
     def _axis_frame(self, s_m: float) -> RigidTransform:
@@ -232,7 +238,7 @@ def corner_points(size: tuple[float, float, float], X: RigidTransform) -> np.nda
 
 PEGS: dict[str, PegSpec] = {
     "vertical": PegSpec(name="vertical", shape="vertical", length_m=0.050),
-    "slanted": PegSpec(name="slanted", shape="slanted", length_m=0.055),
+    "slanted": PegSpec(name="slanted", shape="slanted", length_m=0.055, hole_x_m=0.18),
     "curved": PegSpec(name="curved", shape="curved"),
 }
 

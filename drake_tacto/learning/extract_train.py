@@ -13,6 +13,12 @@ other_two       the two other pegs'
 all             all three pegs'
 ==============  ===========================================================
 
+Episodes of an experiment run are set up like the demonstrations: the vertical peg (symmetric)
+at 0°, the slanted and curved pegs at one of the thesis' orientations 0°, 45°, 90°, 135°
+drawn per episode (``training_orientations``). Pretraining on a peg's demonstrations teaches
+the moves of all four orientations; an agent trained at 0° alone would be pretrained mostly on
+moves that jam there (9 of the 12 slanted demonstrations turn the arm sideways).
+
 Runs are recorded one JSON line each in ``results.jsonl`` (a rerun skips finished runs), a run
 that reaches ``max_episodes`` without success is censored at that budget (``censored``).
 """
@@ -30,7 +36,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from tqdm import tqdm
 
-from drake_tacto.envs.extract import make_peg_extraction_env
+from drake_tacto.envs.extract import ORIENTATIONS_DEG, make_peg_extraction_env
 from drake_tacto.learning.extract_demos import Demonstration, load_demos
 from drake_tacto.learning.extract_pegs import PEG_NAMES
 from drake_tacto.learning.extract_pretrain import (
@@ -65,6 +71,7 @@ class EpisodeTracker(BaseCallback):
         self.max_episodes, self.stop_on_success = max_episodes, stop_on_success
         self.episodes = 0
         self.first_success: int | None = None
+        self.first_success_orientation_deg: float | None = None
         self.returns: list[float] = []
         self.successes: list[bool] = []
         self.failures = 0
@@ -87,6 +94,7 @@ class EpisodeTracker(BaseCallback):
         self._ret = 0.0
         if ok and self.first_success is None:
             self.first_success = self.episodes
+            self.first_success_orientation_deg = info.get("orientation_deg")
         self._bar.set_postfix(episodes=self.episodes, first_success=self.first_success)
         if self.stop_on_success and ok:
             return False
@@ -96,8 +104,16 @@ class EpisodeTracker(BaseCallback):
         self._bar.close()
 
 
-def make_train_env(peg: str, orientation_deg: float = 0.0, **config: Any) -> Any:
-    """The extraction env for training (40-step limit, SB3 Monitor)."""
+def training_orientations(peg: str) -> tuple[float, ...]:
+    """Hole orientations [deg] of an experiment's episodes: those of the peg's demonstrations."""
+    return (0.0,) if peg == "vertical" else ORIENTATIONS_DEG
+
+
+def make_train_env(peg: str, orientation_deg: float | None = 0.0, **config: Any) -> Any:
+    """The extraction env for training (40-step limit, SB3 Monitor).
+
+    ``orientation_deg=None`` draws one of ``ORIENTATIONS_DEG`` per episode.
+    """
     from stable_baselines3.common.monitor import Monitor
 
     return Monitor(make_peg_extraction_env(peg=peg, orientation_deg=orientation_deg,
@@ -176,6 +192,10 @@ class ExperimentProfile:
 PROFILES: dict[str, ExperimentProfile] = {
     "thesis": ExperimentProfile(),
     "reduced": ExperimentProfile(conditions=("none", "all"), seeds=(0, 1), max_episodes=30),
+    # About 40 minutes on one core: the conditions none/same/all on all pegs, 3 seeds, a budget
+    # of 60 episodes (twice 'reduced').
+    "compact": ExperimentProfile(conditions=("none", "same", "all"), seeds=(0, 1, 2),
+                                 max_episodes=60),
     "smoke": ExperimentProfile(pegs=("vertical",), conditions=("none", "all"), seeds=(0,),
                                max_episodes=3, pretrain=PretrainConfig(epochs=20)),
 }
@@ -193,7 +213,8 @@ def run_one(peg: str, condition: str, seed: int, demos: list[Demonstration], *,
             raise ValueError(f"no demonstrations of {pegs} for condition {condition!r}")
         cfg = PretrainConfig(**{**pretrain_config.__dict__, "seed": seed})
         net = pretrain(subset, cfg).net
-    env = make_train_env(peg)
+    phis = training_orientations(peg)
+    env = make_train_env(peg, phis[0] if len(phis) == 1 else None)
     budget = max_episodes * MAX_EPISODE_STEPS
     model = make_dqn(env, pretrained=net, total_timesteps=budget, seed=seed)
     tracker = EpisodeTracker(max_episodes=max_episodes, stop_on_success=True,
@@ -204,6 +225,8 @@ def run_one(peg: str, condition: str, seed: int, demos: list[Demonstration], *,
     return {"peg": peg, "condition": condition, "seed": seed,
             "episodes_to_success": first if first is not None else max_episodes,
             "censored": first is None, "episodes": tracker.episodes,
+            "orientations_deg": list(phis),
+            "success_orientation_deg": tracker.first_success_orientation_deg,
             "steps": int(model.num_timesteps), "sim_failures": tracker.failures,
             "wall_s": time.perf_counter() - start}
 
@@ -220,7 +243,8 @@ def run_experiment(profile: ExperimentProfile, demo_paths: list[Path], out_dir: 
     rows = read_results(results)
     done = {(r["peg"], r["condition"], r["seed"]) for r in rows}
     demos = load_demos(demo_paths)
-    grid = [(p, c, s) for p in profile.pegs for c in profile.conditions for s in profile.seeds]
+    # Seed by seed, so that an interrupted grid is balanced over pegs and conditions.
+    grid = [(p, c, s) for s in profile.seeds for p in profile.pegs for c in profile.conditions]
     for peg, cond, seed in tqdm(grid, desc="runs", disable=not progress):
         if (peg, cond, seed) in done:
             continue
