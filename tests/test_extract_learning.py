@@ -232,3 +232,24 @@ def test_training_writes_checkpoints_and_resumes(tmp_path):
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train("vertical", pretrained=None, total_timesteps=4, seed=0,
               out_dir=tmp_path / "empty", resume=True, progress=False)
+
+
+def test_results_table_goes_to_the_benchmarks_extract_section(tmp_path):
+    import json
+
+    rows = [{"peg": p, "condition": c, "seed": s, "episodes_to_success": e,
+             "censored": e == 60, "episodes": e, "steps": 8 * e, "wall_s": 1.0}
+            for p, c, s, e in (("vertical", "none", 0, 60), ("vertical", "all", 0, 6),
+                               ("slanted", "none", 0, 30), ("slanted", "all", 0, 9))]
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    bench = tmp_path / "BENCHMARKS.md"
+    bench.write_text("# Benchmarks\n\n<!-- sim:begin -->\nkept\n<!-- sim:end -->\n")
+    args = ["extract", "evaluate", "--results", str(run_dir), "--benchmarks", str(bench)]
+    assert main(args) == 0
+    assert main(args) == 0  # a rerun replaces the section
+    text = bench.read_text()
+    assert text.count("<!-- extract:begin -->") == 1 and "kept" in text
+    assert "| vertical | 60.0 (n=1, 1 censored) | 6.0 (n=1) |" in text
+    assert "ratio 6.00x" in text

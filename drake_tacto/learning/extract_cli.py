@@ -9,7 +9,8 @@
   the episodes-to-first-success grid (profiles: thesis, reduced, compact, smoke;
   resumable).
 - ``evaluate --model ZIP --peg P [--html FILE]``: greedy episodes, and an HTML replay of
-  the Q-network driving the scene's Diagram; ``evaluate --results DIR``: table and plots.
+  the Q-network driving the scene's Diagram; ``evaluate --results DIR``: table and plots
+  (``--benchmarks BENCHMARKS.md``: also the file's ``extract`` section).
 """
 
 from __future__ import annotations
@@ -89,6 +90,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         print(T.summary_table(rows))
         for p in T.plot_results(rows, args.results):
             print(f"wrote {p}")
+        if args.benchmarks:
+            from drake_tacto.bench import replace_section
+
+            replace_section(args.benchmarks, "extract",
+                            T.benchmark_section(rows, args.results, note=args.note))
+            print(f"wrote the extract section of {args.benchmarks}")
         return 0
     if args.model is None:
         raise ValueError("evaluate needs --model (or --results)")
@@ -145,4 +152,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--seed", type=int, default=100)
     e.add_argument("--html", type=Path, default=None, help="write a replay of the Diagram")
     e.add_argument("--results", type=Path, default=None, help="experiment directory")
+    e.add_argument("--benchmarks", type=Path, default=None,
+                   help="with --results: write the table to this file's extract section")
+    e.add_argument("--note", default="", help="with --benchmarks: a line on how it was run")
     e.set_defaults(func=_cmd_evaluate)

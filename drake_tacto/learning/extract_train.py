@@ -192,10 +192,9 @@ class ExperimentProfile:
 PROFILES: dict[str, ExperimentProfile] = {
     "thesis": ExperimentProfile(),
     "reduced": ExperimentProfile(conditions=("none", "all"), seeds=(0, 1), max_episodes=30),
-    # About 40 minutes on one core: the conditions none/same/all on all pegs, 3 seeds, a budget
-    # of 60 episodes (twice 'reduced').
-    "compact": ExperimentProfile(conditions=("none", "same", "all"), seeds=(0, 1, 2),
-                                 max_episodes=60),
+    # All five conditions on all pegs, 3 seeds, a budget of 200 episodes: about an hour on one
+    # core (a censored run costs 3-4 min: random exploration loses the grip in ~7 steps).
+    "compact": ExperimentProfile(seeds=(0, 1, 2), max_episodes=200),
     "smoke": ExperimentProfile(pegs=("vertical",), conditions=("none", "all"), seeds=(0,),
                                max_episodes=3, pretrain=PretrainConfig(epochs=20)),
 }
@@ -287,6 +286,27 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
         lines.append(f"\nno pretraining: mean {np.mean(none):.1f} episodes; any pretraining: "
                      f"mean {np.mean(pre):.1f}; ratio {ratio:.2f}x (target ≥ 3x; censored runs "
                      f"count at the budget, so the ratio is a lower bound when 'none' is censored)")
+    return "\n".join(lines)
+
+
+def benchmark_section(rows: list[dict[str, Any]], results_dir: str | Path, *,
+                      note: str = "") -> str:
+    """The ``extract`` section of BENCHMARKS.md: the summary table, run counts, wall time."""
+    wall = sum(r["wall_s"] for r in rows)
+    steps = sum(r["steps"] for r in rows)
+    budgets = sorted({r["episodes"] for r in rows if r["censored"]})
+    seeds = sorted({r["seed"] for r in rows})
+    lines = [
+        "## Peg extraction (`drake-tacto extract evaluate --results DIR --benchmarks "
+        "BENCHMARKS.md`)", "",
+        f"Episodes to the first successful extraction, mean over seeds {seeds} "
+        f"({len(rows)} runs from `{results_dir}`; censored runs count at their budget"
+        + (f" of {budgets[-1]} episodes" if budgets else "") + "). "
+        f"{steps} env steps in {wall / 60:.1f} min of training wall time "
+        f"({steps / max(wall, 1e-9):.1f} steps/s).", ""]
+    if note:
+        lines += [note, ""]
+    lines.append(summary_table(rows))
     return "\n".join(lines)
 
 
