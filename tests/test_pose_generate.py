@@ -33,7 +33,7 @@ def test_run_has_the_rigs_streams_and_rates(record, tmp_path):
 
 
 def test_pressure_feedback_grasp_loads_both_fingers(record):
-    config = TactileConfig()
+    config = TactileConfig(device_seed=record.meta["device_seed"])
     lo, hi = config.barometer.range_kPa
     kpa_per_count = (hi - lo) / (2**config.barometer.bits - 1)
     baselines = draw_module_params(config, 4, record.meta["sensor_seed"]).baro_baseline

@@ -173,3 +173,20 @@ def test_streams_have_their_own_rates_and_jitter():
     # Saturation: counts within the 10-bit range; the accelerometer within ±2 g.
     assert baro[:, 1].min() >= 0 and baro[:, 1].max() <= 1023
     assert np.abs(marg[:, 1:4]).max() <= 2 * GRAVITY_M_S2
+
+
+def test_device_seed_keeps_the_modules_constants_across_runs():
+    from drake_tacto.systems.tactile import TactileConfig, draw_module_params
+
+    rig = TactileConfig(device_seed=5)
+    a, b = draw_module_params(rig, 4, seed=1), draw_module_params(rig, 4, seed=2)
+    for name in ("baro_baseline", "acc_bias", "gyro_bias", "hard_iron"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert np.abs(getattr(a, name)).max() > 0
+    assert not np.array_equal(a.marg_phase, b.marg_phase), "each run has its own clock"
+    assert not np.array_equal(a.baro_period, b.baro_period)
+    per_run = TactileConfig()
+    c, d = draw_module_params(per_run, 4, seed=1), draw_module_params(per_run, 4, seed=2)
+    assert not np.array_equal(c.hard_iron, d.hard_iron)
+    other_rig = draw_module_params(TactileConfig(device_seed=6), 4, seed=1)
+    assert not np.array_equal(a.hard_iron, other_rig.hard_iron)

@@ -117,6 +117,11 @@ class TactileConfig:
     Python callbacks cost ~0.1 ms each, so longer blocks cost less per simulated second."""
     noise_free: bool = False
     """Zero every noise, bias, offset, jitter and rate spread (quantisation stays)."""
+    device_seed: int | None = None
+    """Seed of the physical modules' constants: barometer baselines, MARG biases and hard
+    iron. A rig keeps its modules, so every run of a dataset shares one value; ``None``
+    draws them from the run's seed (each run a different set of modules). Clock rates,
+    phases, jitter and noise always follow the run's seed."""
 
 
 @dataclass(frozen=True)
@@ -134,21 +139,30 @@ class _ModuleParams:
 
 
 def draw_module_params(config: TactileConfig, n_modules: int, seed: int) -> _ModuleParams:
-    """Draw each module's clock and calibration constants from ``seed``."""
+    """Draw each module's clock and calibration constants.
+
+    Baselines, biases and hard iron come from ``config.device_seed`` when it is set, else
+    from ``seed``; the clocks (rates and phases) always come from ``seed`` (the run).
+    """
     b, m = config.barometer, config.marg
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7AC70]))
+    run = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7AC70]))
+    dev = run if config.device_seed is None else np.random.default_rng(
+        np.random.SeedSequence([int(config.device_seed), 0xDE71CE]))
     nf = 0.0 if config.noise_free else 1.0
-    baro_period = 1.0 / (b.rate_hz * (1.0 + nf * b.rate_spread * rng.standard_normal(n_modules)))
-    marg_period = 1.0 / (m.rate_hz * (1.0 + nf * m.rate_spread * rng.standard_normal(n_modules)))
+    baro_period = 1.0 / (b.rate_hz * (1.0 + nf * b.rate_spread * run.standard_normal(n_modules)))
+    marg_period = 1.0 / (m.rate_hz * (1.0 + nf * m.rate_spread * run.standard_normal(n_modules)))
+    baro_phase = run.uniform(0.25, 0.75, n_modules) * baro_period
+    baro_baseline = b.baseline_kPa + nf * b.baseline_spread_kPa * dev.standard_normal(n_modules)
+    marg_phase = run.uniform(0.25, 0.75, n_modules) * marg_period
     return _ModuleParams(
         baro_period=baro_period,
-        baro_phase=rng.uniform(0.25, 0.75, n_modules) * baro_period,
-        baro_baseline=b.baseline_kPa + nf * b.baseline_spread_kPa * rng.standard_normal(n_modules),
+        baro_phase=baro_phase,
+        baro_baseline=baro_baseline,
         marg_period=marg_period,
-        marg_phase=rng.uniform(0.25, 0.75, n_modules) * marg_period,
-        acc_bias=nf * m.acc_bias_m_s2 * rng.standard_normal((n_modules, 3)),
-        gyro_bias=nf * m.gyro_bias_rad_s * rng.standard_normal((n_modules, 3)),
-        hard_iron=nf * m.hard_iron_gauss * rng.standard_normal((n_modules, 3)),
+        marg_phase=marg_phase,
+        acc_bias=nf * m.acc_bias_m_s2 * dev.standard_normal((n_modules, 3)),
+        gyro_bias=nf * m.gyro_bias_rad_s * dev.standard_normal((n_modules, 3)),
+        hard_iron=nf * m.hard_iron_gauss * dev.standard_normal((n_modules, 3)),
     )
 
 

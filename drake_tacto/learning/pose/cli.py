@@ -49,7 +49,8 @@ def _live(args: argparse.Namespace) -> int:
     from drake_tacto.learning.pose.live import run_live
 
     result = run_live(args.model, object_name=args.object, duration_s=args.duration,
-                      seed=args.seed, html=args.html, plot=args.plot)
+                      seed=args.seed, device_seed=args.device_seed, html=args.html,
+                      plot=args.plot)
     for path in (args.html, args.plot):
         if path is not None:
             print(f"wrote {path}")
@@ -115,6 +116,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    choices=["cylinder_57", "cylinder_65", "cylinder_80"])
     p.add_argument("--duration", type=float, default=8.0, help="simulated time [s]")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device-seed", dest="device_seed", type=int, default=0,
+                   help="the modules' constants: the seed of the model's training dataset")
     p.add_argument("--html", type=Path, default=None, help="replay with estimate and truth")
     p.add_argument("--plot", type=Path, default=None, help="estimate and truth over time")
     p.set_defaults(func=_live)

@@ -96,6 +96,9 @@ class GenerateConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     grasp: GraspConfig = field(default_factory=GraspConfig)
+    device_seed: int | None = None
+    """Seed of the four modules' constants (barometer baselines, MARG biases, hard iron),
+    shared by every run as the thesis' rig kept its modules; ``None``: the dataset seed."""
 
 
 PROFILES: dict[str, dict[str, int]] = {
@@ -174,9 +177,17 @@ class Rig:
 
 
 def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator,
-              *, meshcat: object | None = None, duration_s: float | None = None) -> Rig:
-    """Scene + operator profile + pressure grasp controller + sample and pose logs."""
+              *, meshcat: object | None = None, duration_s: float | None = None,
+              device_seed: int | None = None) -> Rig:
+    """Scene + operator profile + pressure grasp controller + sample and pose logs.
+
+    ``device_seed`` fixes the modules' constants (see :class:`GenerateConfig`); ``None``
+    keeps ``config.device_seed``, or the scene's own setting when that is ``None`` too.
+    """
     scenario = _object_scenario(config, object_name)
+    device = config.device_seed if device_seed is None else device_seed
+    if device is not None:
+        scenario.tactile.device_seed = int(device)
     offset = rng.uniform(*config.operator.axis_offset_m)
     direction = rng.uniform(*config.operator.axis_direction_rad)
     scenario.operator.axis_offset_m = [offset * math.cos(direction), offset * math.sin(direction)]
@@ -206,7 +217,8 @@ def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed:
                  ) -> RunRecord:
     """One run: grasp, operator moves, logs; deterministic in ``seed``."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, run_index, 0x5EED]))
-    rig = build_rig(config, object_name, rng)
+    device_seed = seed if config.device_seed is None else config.device_seed
+    rig = build_rig(config, object_name, rng, device_seed=device_seed)
     scenario, logger, pose_log = rig.scene.scenario, rig.logger, rig.pose_log
     sensor_seed = rig.sensor_seed
     diagram = rig.builder.Build()
@@ -233,7 +245,7 @@ def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed:
             acc_m_s2=marg[:, 1:4], gyro_rad_s=marg[:, 4:7], mag_gauss=marg[:, 7:10]))
     meta = {
         "n_modules": len(modules), "source": "sim", "seed": int(seed), "run_index": run_index,
-        "sensor_seed": sensor_seed,
+        "sensor_seed": sensor_seed, "device_seed": int(device_seed),
         "object": {"name": object_name, "diameter_m": OBJECTS.get(object_name)},
         "modules": list(scenario.modules),
         "config": json.loads(json.dumps(asdict(config))),
@@ -250,7 +262,9 @@ def generate_dataset(out_dir: str | Path, *, seed: int = 0, config: GenerateConf
             raise ValueError(f"unknown object {name!r}; known: {sorted(OBJECTS)}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(name, r) for name in config.objects for r in range(config.runs_per_object)]
+    # Recorded in sessions: each session turns every object once, so the time order (and
+    # every rolling fold) mixes the objects as a pooled recording does.
+    jobs = [(name, r) for r in range(config.runs_per_object) for name in config.objects]
     paths = []
     for i, (name, r) in enumerate(tqdm(jobs, desc="runs", unit="run", disable=not progress)):
         record = simulate_run(config, name, i, seed)

@@ -16,7 +16,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Context, LeafSystem
 
 from drake_tacto.io import atomic_write, write_atomically
-from drake_tacto.learning.pose.generate import GenerateConfig, build_rig, camera_labels
+from drake_tacto.learning.pose.generate import OBJECTS, GenerateConfig, build_rig, camera_labels
 from drake_tacto.learning.pose.models import load_model
 from drake_tacto.simulate import frame_camera
 from drake_tacto.systems.yaw_estimator import add_online_yaw_estimator
@@ -60,14 +60,19 @@ class LiveResult:
 
 
 def run_live(model_path: str | Path, *, object_name: str = "cylinder_65", duration_s: float = 8.0,
-             seed: int = 0, html: str | Path | None = None, plot: str | Path | None = None,
-             ) -> LiveResult:
-    """Simulate the rig with the model estimating the yaw online; optional replay and plot."""
+             seed: int = 0, device_seed: int = 0, html: str | Path | None = None,
+             plot: str | Path | None = None) -> LiveResult:
+    """Simulate the rig with the model estimating the yaw online; optional replay and plot.
+
+    ``device_seed`` picks the modules' constants: use the seed of the dataset the model was
+    trained on (the same physical modules).
+    """
     model = load_model(model_path)
     config = GenerateConfig()
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x11FE]))
     meshcat = Meshcat() if html is not None else None
-    rig = build_rig(config, object_name, rng, meshcat=meshcat, duration_s=duration_s)
+    rig = build_rig(config, object_name, rng, meshcat=meshcat, duration_s=duration_s,
+                    device_seed=device_seed)
     features, policy = add_online_yaw_estimator(
         rig.builder, rig.scene_system.GetOutputPort("marg_samples"),
         rig.scene_system.GetOutputPort("baro_samples"), model=model, sensors=rig.scene.sensors,
@@ -101,7 +106,7 @@ def run_live(model_path: str | Path, *, object_name: str = "cylinder_65", durati
         k += 1
     log = rig.pose_log.FindLog(simulator.get_context())
     t = np.asarray(times)
-    marker = 0.6 * 0.065 / 2
+    marker = 0.6 * OBJECTS.get(object_name, 0.065) / 2
     truth = camera_labels(np.random.default_rng(0), type(config.camera)(marker_noise_m=0.0),
                           t, log.sample_times(), log.data()[:4], marker)
     result = LiveResult(t, np.asarray(estimates), truth)
