@@ -253,3 +253,15 @@ def test_results_table_goes_to_the_benchmarks_extract_section(tmp_path):
     assert text.count("<!-- extract:begin -->") == 1 and "kept" in text
     assert "| vertical | 60.0 (n=1, 1 censored) | 6.0 (n=1) |" in text
     assert "ratio 6.00x" in text
+    assert "all 45.0/7.5 = 6.00x (n=2)" in text
+
+
+def test_profile_grid_runs_seed_by_seed_and_honours_condition_seeds():
+    from drake_tacto.learning.extract_train import PROFILES, ExperimentProfile
+
+    p = ExperimentProfile(pegs=("vertical", "curved"), conditions=("none", "other"),
+                          seeds=(0, 1), condition_seeds={"other": (0,)})
+    assert p.grid() == [("vertical", "none", 0), ("vertical", "other", 0),
+                        ("curved", "none", 0), ("curved", "other", 0),
+                        ("vertical", "none", 1), ("curved", "none", 1)]
+    assert len(PROFILES["compact"].grid()) == 3 * 3 * 3 + 3 * 2

@@ -187,14 +187,22 @@ class ExperimentProfile:
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     max_episodes: int = 300
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    condition_seeds: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    """Conditions run on fewer seeds than ``seeds`` (condition → its seeds)."""
+
+    def grid(self) -> list[tuple[str, str, int]]:
+        """(peg, condition, seed) runs, seed by seed, so that an interrupted grid is balanced."""
+        return [(p, c, s) for s in self.seeds for p in self.pegs for c in self.conditions
+                if s in self.condition_seeds.get(c, self.seeds)]
 
 
 PROFILES: dict[str, ExperimentProfile] = {
     "thesis": ExperimentProfile(),
     "reduced": ExperimentProfile(conditions=("none", "all"), seeds=(0, 1), max_episodes=30),
-    # All five conditions on all pegs, 3 seeds, a budget of 200 episodes: about an hour on one
-    # core (a censored run costs 3-4 min: random exploration loses the grip in ~7 steps).
-    "compact": ExperimentProfile(seeds=(0, 1, 2), max_episodes=200),
+    # none/same/all on all pegs over 3 seeds, other/other_two on seed 0, a budget of 200
+    # episodes: 56 min on one core (a censored run costs 3-7 min; docs/results.md).
+    "compact": ExperimentProfile(seeds=(0, 1, 2), max_episodes=200,
+                                 condition_seeds={"other": (0,), "other_two": (0,)}),
     "smoke": ExperimentProfile(pegs=("vertical",), conditions=("none", "all"), seeds=(0,),
                                max_episodes=3, pretrain=PretrainConfig(epochs=20)),
 }
@@ -242,9 +250,7 @@ def run_experiment(profile: ExperimentProfile, demo_paths: list[Path], out_dir: 
     rows = read_results(results)
     done = {(r["peg"], r["condition"], r["seed"]) for r in rows}
     demos = load_demos(demo_paths)
-    # Seed by seed, so that an interrupted grid is balanced over pegs and conditions.
-    grid = [(p, c, s) for s in profile.seeds for p in profile.pegs for c in profile.conditions]
-    for peg, cond, seed in tqdm(grid, desc="runs", disable=not progress):
+    for peg, cond, seed in tqdm(profile.grid(), desc="runs", disable=not progress):
         if (peg, cond, seed) in done:
             continue
         row = run_one(peg, cond, seed, demos, max_episodes=profile.max_episodes,
@@ -286,6 +292,19 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
         lines.append(f"\nno pretraining: mean {np.mean(none):.1f} episodes; any pretraining: "
                      f"mean {np.mean(pre):.1f}; ratio {ratio:.2f}x (target ≥ 3x; censored runs "
                      f"count at the budget, so the ratio is a lower bound when 'none' is censored)")
+        base = {(r["peg"], r["seed"]): r["episodes_to_success"] for r in rows
+                if r["condition"] == "none"}
+        per = []
+        for c in conds:
+            v = [r for r in rows if r["condition"] == c and (r["peg"], r["seed"]) in base]
+            if c == "none" or not v:
+                continue
+            b = np.mean([base[(r["peg"], r["seed"])] for r in v])
+            m = np.mean([r["episodes_to_success"] for r in v])
+            per.append(f"{c} {b:.1f}/{m:.1f} = {b / max(m, 1e-9):.2f}x (n={len(v)})")
+        if per:
+            lines.append("\nper condition, 'none' against it on the same pegs and seeds (the "
+                         "thesis' 178 against 48 is none against all): " + "; ".join(per))
     return "\n".join(lines)
 
 
