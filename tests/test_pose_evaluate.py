@@ -120,7 +120,7 @@ def test_window_sweep_outputs(dataset, tmp_path):
     assert read_config(tmp_path / "config.json") == TINY
     md = (tmp_path / "window_sweep.md").read_text()
     assert "| Window | MAE | MSE | R² | EXP |" in md and " ± " in md
-    assert "## LSTM (thesis): LSTM 8-4, dense 4" in md
+    assert "## LSTM: LSTM 8-4, dense 4" in md
     assert "| GRU (compact) | GRU 4 |" in (tmp_path / "model_comparison.md").read_text()
     with (tmp_path / "cv_results.csv").open() as f:
         rows = list(csv.DictReader(f))

@@ -37,6 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from tqdm import tqdm
 
 from drake_tacto.envs.extract import ORIENTATIONS_DEG, make_peg_extraction_env
+from drake_tacto.io import atomic_write
 from drake_tacto.learning.extract_demos import Demonstration, load_demos
 from drake_tacto.learning.extract_pegs import PEG_NAMES
 from drake_tacto.learning.extract_pretrain import (
@@ -345,7 +346,7 @@ def plot_results(rows: list[dict[str, Any]], out_dir: str | Path) -> list[Path]:
     ax.set_ylabel("episodes to first success")
     fig.tight_layout()
     paths.append(out / "pretrained_vs_not.png")
-    fig.savefig(paths[-1], dpi=120)
+    atomic_write(paths[-1], lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)
     pegs = [p for p in PEG_NAMES if any(r["peg"] == p for r in rows)]
     conds = [c for c in CONDITIONS if any(r["condition"] == c for r in rows)]
@@ -359,6 +360,6 @@ def plot_results(rows: list[dict[str, Any]], out_dir: str | Path) -> list[Path]:
         ax.tick_params(axis="x", rotation=30)
     fig.tight_layout()
     paths.append(out / "per_peg_conditions.png")
-    fig.savefig(paths[-1], dpi=120)
+    atomic_write(paths[-1], lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)
     return paths

@@ -34,6 +34,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from drake_tacto.io import atomic_write
 from drake_tacto.simulate import write_atomically
 
 ENV_ID = "drake_tacto/GraspApproach-v0"
@@ -342,9 +343,7 @@ def plot_learning_curves(episodes_csv: str | Path, out: str | Path, window: int 
     axes[1].set_xlabel("episode")
     fig.suptitle("PPO grasp approach under positional uncertainty")
     fig.tight_layout()
-    out = Path(out)
-    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
-    fig.savefig(tmp, dpi=120)
+    out = atomic_write(out, lambda f: fig.savefig(f, format=Path(out).suffix[1:] or "png",
+                                                dpi=120))
     plt.close(fig)
-    tmp.replace(out)
     return out

@@ -97,7 +97,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                               "plots; or score a saved --model")):
         p = cmds.add_parser(name, help=text)
         p.add_argument("dataset", type=Path, help="directory of run files (.npz)")
-        p.add_argument("--profile", choices=["quick", "full"], default="quick")
+        p.add_argument("--profile", choices=["quick", "cpu", "full"], default="quick")
         p.add_argument("--device", default="auto", help="cpu, cuda or auto")
         p.add_argument("--seed", type=int, default=0)
         if name == "train":

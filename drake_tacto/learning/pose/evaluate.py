@@ -126,7 +126,8 @@ class EvalConfig:
 
     @classmethod
     def profile(cls, name: str) -> EvalConfig:
-        """``"full"`` (the thesis protocol) or ``"quick"`` (minutes on two CPU cores)."""
+        """``"full"`` (the thesis protocol), ``"cpu"`` (about an hour on two CPU cores, on the
+        full dataset) or ``"quick"`` (minutes on two CPU cores)."""
         if name not in PROFILES:
             raise ValueError(f"unknown profile {name!r}, expected one of {sorted(PROFILES)}")
         return PROFILES[name]
@@ -134,6 +135,19 @@ class EvalConfig:
 
 PROFILES: dict[str, EvalConfig] = {
     "full": EvalConfig(),
+    # What one CPU core does in under an hour on the full dataset: the compact GRU (32)
+    # swept over windows, and at window 40 a reduced LSTM (128/64, the thesis' layer
+    # pattern, 18x the GRU's parameters) beside ridge and linear regression.
+    "cpu": EvalConfig(
+        windows=(5, 10, 20, 40, 60),
+        iterations=2,
+        sweep_models=("gru",),
+        train=TrainConfig(epochs=40, learning_rate=1e-3),
+        lstm_recurrent=(128, 64),
+        lstm_dense=(32, 16, 8),
+        gru_recurrent=(32,),
+        gru_dense=(16,),
+    ),
     "quick": EvalConfig(
         windows=(5, 20, 40),
         iterations=1,

@@ -15,7 +15,9 @@ which tilt the MARG chips, changing what their accelerometers and magnetometers 
 shifts the object between the fingers (the underactuated phalanges re-settle, changing the
 modules' pressures and orientations), and the moves themselves show as gyroscope and
 micro-vibration transients. These responses depend on where the object has been turned to
-and on how it got there, which is what the windowed models learn.
+and on how it got there, which is what the windowed models learn. The mapping is only
+learnable across runs because the runs share one rig: the same four modules (baselines,
+biases, hard iron: ``device_seed``) and an operator with a consistent grip habit.
 """
 
 import json

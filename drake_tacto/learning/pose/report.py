@@ -7,6 +7,7 @@ pyplot state or display backend is involved.
 from __future__ import annotations
 
 import csv
+import io
 import json
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
@@ -17,6 +18,7 @@ import numpy as np
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 
+from drake_tacto.io import atomic_write, write_atomically
 from drake_tacto.learning.pose.align import AlignedRun
 from drake_tacto.learning.pose.models import MODEL_KINDS
 from drake_tacto.learning.pose.windows import WindowSet
@@ -27,7 +29,7 @@ if TYPE_CHECKING:
 METRIC_LABELS = {"mae": "MAE [rad]", "mse": "MSE [rad²]", "r2": "R²", "ev": "EXP"}
 HIGHER_IS_BETTER = {"mae": False, "mse": False, "r2": True, "ev": True}
 MODEL_NAMES = {
-    "lstm": "LSTM (thesis)",
+    "lstm": "LSTM",
     "gru": "GRU (compact)",
     "ridge": "Ridge regressor",
     "linear": "Linear regressor",
@@ -36,16 +38,15 @@ MODEL_NAMES = {
 
 def write_json(path: Path, data: dict[str, Any]) -> Path:
     """Write ``data`` as indented JSON; returns ``path``."""
-    path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    return path
+    return write_atomically(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else [])
-        writer.writeheader()
-        writer.writerows(rows)
-    return path
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]) if rows else [])
+    writer.writeheader()
+    writer.writerows(rows)
+    return write_atomically(path, text.getvalue())
 
 
 def summarize(fits: Iterable[FitResult]) -> list[dict[str, Any]]:
@@ -97,7 +98,7 @@ def write_window_tables(
             "",
         ]
     md = stem.with_suffix(".md")
-    md.write_text("\n".join(parts))
+    write_atomically(md, "\n".join(parts))
     return [md, _write_csv(stem.with_suffix(".csv"), rows)]
 
 
@@ -121,7 +122,8 @@ def write_comparison_tables(stem: Path, rows: Sequence[dict[str, Any]], window: 
         "CPU latency [ms]",
     ]
     md = stem.with_suffix(".md")
-    md.write_text(
+    write_atomically(
+        md,
         f"# Model comparison, window {window}\n\nMean ± std over folds × iterations; MAE in "
         "rad, MSE in rad². Latency: median single-window prediction on one CPU thread.\n\n"
         + _markdown_table(header, body)
@@ -196,7 +198,7 @@ def plot_metrics_vs_window(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
         ax.set(xlabel="window [samples]", ylabel=label)
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
     return path
 
 
@@ -225,7 +227,7 @@ def plot_loss_curves(path: Path, fits: Sequence[FitResult]) -> Path:
         ax_val.legend(fontsize="small", ncol=2)
     else:
         ax_val.text(0.5, 0.5, "no multi-epoch fits", ha="center", transform=ax_val.transAxes)
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
     return path
 
 
@@ -252,7 +254,7 @@ def plot_prediction_trace(
         ax.set(ylabel="yaw [rad]")
         ax.legend(loc="upper right", fontsize="small")
     axes[-1].set(xlabel="validation label")
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
     return path
 
 
