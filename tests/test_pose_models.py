@@ -155,3 +155,13 @@ def test_spec_validation():
     assert ModelSpec.from_dict(ModelSpec("gru", 4, 4, (5,), (2,)).to_dict()) == ModelSpec(
         "gru", 4, 4, (5,), (2,)
     )
+
+
+def test_weight_decay_shrinks_the_weights(windows):
+    def weight_norm(decay):
+        model, _ = fit_model(_spec("gru", windows), windows,
+                             config=TrainConfig(epochs=6, batch_size=32, learning_rate=3e-3,
+                                                weight_decay=decay), device="cpu", seed=1)
+        return sum(float((t.float() ** 2).sum()) for t in model.weight_tensors().values())
+
+    assert weight_norm(0.5) < 0.8 * weight_norm(0.0)

@@ -284,11 +284,13 @@ class TrainConfig:
         epochs: training epochs (thesis 400); the best-validation epoch's weights are kept.
         batch_size: windows per Adam step (thesis 128).
         learning_rate: Adam learning rate (thesis 0.00025).
+        weight_decay: Adam's L2 penalty on the weights (thesis none: 0).
     """
 
     epochs: int = 400
     batch_size: int = 128
     learning_rate: float = 2.5e-4
+    weight_decay: float = 0.0
 
 
 @dataclass
@@ -442,7 +444,9 @@ def _fit_recurrent(
         va = _DeviceWindows(
             val, samples if val.samples is train.samples else on_device(val.samples)
         )
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
+    optimizer = torch.optim.Adam(
+        net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
     history = TrainHistory()
     best_state = None
     epochs = tqdm(range(config.epochs), desc="epochs", leave=False, disable=not progress)
