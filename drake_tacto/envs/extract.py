@@ -201,7 +201,7 @@ class PegExtractionTask(Task):
         ctx = plant.CreateDefaultContext()
         X_WH = plant.GetFrameByName("base", plant.GetModelInstanceByName("hole")).CalcPoseInWorld(ctx)
         simulator = Simulator(scene.diagram)
-        return _Built(phi, scene, simulator, commander, X_WH, _surface_offset(plant, arm))
+        return _Built(phi, scene, simulator, commander, X_WH, _surface_offset(plant, scene.scene_graph, arm))
 
     # ----------------------------------------------------------------- episode
     def _reset_state(self) -> None:
@@ -376,7 +376,7 @@ def reward_terms(*, success: bool, pressure: np.ndarray, pressure0: np.ndarray, 
             "rubbing": float(rubbing), "height": height}
 
 
-def _surface_offset(plant, arm) -> float:  # noqa: ANN001
+def _surface_offset(plant, scene_graph, arm) -> float:  # noqa: ANN001
     """Distance of module_left's skin surface from E's x axis with the jaws at 0 [m]."""
     ctx = plant.CreateDefaultContext()
     q = plant.GetPositions(ctx, arm)
@@ -385,7 +385,8 @@ def _surface_offset(plant, arm) -> float:  # noqa: ANN001
     X_WE = end_effector_pose(plant, ctx)
     rest = plant.GetFrameByName("skin_rest", plant.GetModelInstanceByName(MODULES[0]))
     skin = plant.GetBodyByName("skin", plant.GetModelInstanceByName(MODULES[0]))
-    half = skin.default_mass() and 0.005  # the skin box is 10 mm thick (tactile_module.sdf)
+    (geometry,) = plant.GetCollisionGeometriesForBody(skin)
+    half = 0.5 * scene_graph.model_inspector().GetShape(geometry).height()  # box z size
     p_ES = X_WE.inverse().multiply(rest.CalcPoseInWorld(ctx).multiply([0.0, 0.0, half]))
     return float(np.hypot(p_ES[1], p_ES[2]))
 
