@@ -126,7 +126,7 @@ class EvalConfig:
 
     @classmethod
     def profile(cls, name: str) -> EvalConfig:
-        """``"full"`` (the thesis protocol), ``"cpu"`` (about an hour on two CPU cores, on the
+        """``"full"`` (the thesis protocol), ``"cpu"`` (under an hour on one CPU core, on the
         full dataset) or ``"quick"`` (minutes on two CPU cores)."""
         if name not in PROFILES:
             raise ValueError(f"unknown profile {name!r}, expected one of {sorted(PROFILES)}")
