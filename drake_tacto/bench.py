@@ -15,8 +15,9 @@ from pathlib import Path
 from pydrake.systems.analysis import Simulator
 
 from drake_tacto import DIAGRAMS_DIR
+from drake_tacto.io import write_atomically
 from drake_tacto.scene import load_scenario
-from drake_tacto.simulate import build_driven_diagram, write_atomically
+from drake_tacto.simulate import build_driven_diagram
 
 SCENES = ("arm_cuboid", "gripper_cylinder")
 

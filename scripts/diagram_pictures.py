@@ -2,8 +2,9 @@
 
 from drake_tacto import DIAGRAMS_DIR, PACKAGE_ROOT
 from drake_tacto.builder import build_scene
+from drake_tacto.io import write_atomically
 from drake_tacto.scene import load_scenario
-from drake_tacto.simulate import diagram_svg, write_atomically
+from drake_tacto.simulate import diagram_svg
 
 if __name__ == "__main__":
     out = PACKAGE_ROOT / "docs" / "diagrams"

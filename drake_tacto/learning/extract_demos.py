@@ -47,10 +47,10 @@ from drake_tacto.envs.extract import (
     make_peg_extraction_env,
     unwrap_task,
 )
+from drake_tacto.io import write_atomically
 from drake_tacto.learning.extract_motion import ACTIONS, KEYS
 from drake_tacto.learning.extract_pegs import PEG_NAMES
 from drake_tacto.learning.extract_planner import ChannelPlanner, PlannerConfig
-from drake_tacto.simulate import write_atomically
 
 FORMAT = "drake_tacto.peg_demo/1"
 MAX_DEMO_STEPS = 40

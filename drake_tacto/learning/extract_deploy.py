@@ -36,6 +36,7 @@ from drake_tacto.envs.extract import (
     placed_scenario,
     unwrap_task,
 )
+from drake_tacto.io import write_atomically
 from drake_tacto.learning.extract_motion import (
     ArmCommander,
     EndEffectorTarget,
@@ -43,7 +44,6 @@ from drake_tacto.learning.extract_motion import (
     apply_action,
     target_from_pose,
 )
-from drake_tacto.simulate import write_atomically
 from drake_tacto.systems.madgwick import quaternion_delta
 from drake_tacto.systems.policy import LearnedPolicySystem
 

@@ -24,9 +24,9 @@ from safetensors.torch import load_file, save_file
 from stable_baselines3.common.torch_layers import create_mlp
 
 from drake_tacto.envs.extract import OBS_SIZE
+from drake_tacto.io import write_atomically
 from drake_tacto.learning.extract_demos import Demonstration
 from drake_tacto.learning.extract_motion import ACTIONS
-from drake_tacto.simulate import write_atomically
 
 NET_ARCH: tuple[int, ...] = (64, 32, 16)
 """Hidden layer widths (the thesis' three dense layers)."""

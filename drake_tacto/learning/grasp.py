@@ -34,8 +34,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drake_tacto.io import atomic_write
-from drake_tacto.simulate import write_atomically
+from drake_tacto.io import atomic_write, write_atomically
 
 ENV_ID = "drake_tacto/GraspApproach-v0"
 

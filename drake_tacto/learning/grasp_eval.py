@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from drake_tacto.envs.grasp import GraspConfig
-from drake_tacto.simulate import write_atomically
+from drake_tacto.io import write_atomically
 
 METHODS = ("ppo", "camera", "random", "scripted")
 

@@ -46,7 +46,7 @@ from threadpoolctl import threadpool_limits
 from torch import nn
 from tqdm.auto import tqdm
 
-from drake_tacto.learning.pose.dataset import atomic_write
+from drake_tacto.io import atomic_write
 from drake_tacto.learning.pose.windows import Standardizer, WindowSet
 
 RECURRENT_KINDS = ("lstm", "gru")
