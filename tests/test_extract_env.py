@@ -185,6 +185,23 @@ def test_reward_branches():
     assert terms["reward"] == pytest.approx(cfg.height_reward)              # (b) up
     terms = reward_terms(success=False, pressure=p0, pressure0=p0, dz_m=-0.0025, config=cfg)
     assert terms["reward"] == pytest.approx(-0.5 * cfg.height_reward)       # (b) down
+    terms = reward_terms(success=False, pressure=p0, pressure0=p0, dz_m=0.005, config=cfg,
+                         lost=True)
+    assert terms["reward"] == cfg.lost_reward == -0.5                       # grip lost
+    terms = reward_terms(success=True, pressure=p0, pressure0=p0, dz_m=0.005, config=cfg,
+                         lost=True)
+    assert terms["reward"] == 1.0                                           # out wins
+
+
+def test_losing_the_peg_is_penalised_in_simulation():
+    """Pulling the slanted peg straight up at 0° jams it and it slides out of the grip: the
+    rising steps earn the height reward, the step that loses the peg −0.5 and ends it."""
+    env = env_of("slanted")
+    env.reset(seed=0)
+    rewards, info = run(env, lambda t: action_index("z+"), 10)
+    assert info["lost"] and not info["success"] and len(rewards) < 10
+    assert rewards[-1] == -0.5
+    assert all(0.0 < r <= 0.1 + 1e-9 for r in rewards[:-1])
 
 
 def test_rubbing_against_the_wall_is_penalised_in_simulation():

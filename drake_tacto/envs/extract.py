@@ -43,6 +43,11 @@ Reward (the thesis' equation), per step:
         from its value at the start (the peg rubbing or jamming against the walls);
     (b) otherwise ``height_reward`` · clip(Δz_E / step_m, −1, 1): the change of the measured
         end-effector height over the step.
+    The step on which the peg slips out of the grip (``lost``, which ends the episode) takes
+    ``lost_reward`` (−0.5, branch (a)'s value) instead of (a)/(b): losing the peg is the
+    worst contact failure there is, and the thesis ends its episodes on wrong contact with a
+    penalty. Without it a grip lost after a few upward moves scored their height reward and
+    nothing else, above every honest extraction that rubbed on its way out.
 Each term is reported in ``info``.
 
 Termination: the peg is out (success), or it slipped ``lost_m`` out of the grip (``lost``).
@@ -112,6 +117,8 @@ class ExtractionConfig:
     """Height of the peg's lowest shank corner above the mouth that counts as out [m]."""
     lost_m: float = 0.008
     """Slip of the peg in the grip that ends the episode [m]."""
+    lost_reward: float = -0.5
+    """Reward of the step that loses the peg (branch (a)'s value; see the module docstring)."""
     sensor_seed: int = 0
     """Seed of the modules' noise, clocks and calibration."""
 
@@ -330,11 +337,12 @@ class PegExtractionTask(Task):
         m = self._measure(context)
         dz = float(m["X_WE"].translation()[2]) - self._z_prev
         success = self.peg_height_m(context) >= self.config.success_margin_m
+        lost = self.slip_m(context) > self.config.lost_m
         return reward_terms(success=success, pressure=m["pressure"], pressure0=self.pressure0,
-                            dz_m=dz, config=self.config)
+                            dz_m=dz, config=self.config, lost=lost)
 
     def reward(self, simulator: Simulator, context: Context, action: Any) -> float:
-        """+1 out, −0.5 rubbing, else the height term."""
+        """+1 out, ``lost_reward`` lost, −0.5 rubbing, else the height term."""
         self._last_terms = self.reward_terms(context)
         return self._last_terms["reward"]
 
@@ -355,7 +363,7 @@ class PegExtractionTask(Task):
 
 
 def reward_terms(*, success: bool, pressure: np.ndarray, pressure0: np.ndarray, dz_m: float,
-                 config: ExtractionConfig) -> dict[str, float]:
+                 config: ExtractionConfig, lost: bool = False) -> dict[str, float]:
     """The thesis' reward and its terms.
 
     Args:
@@ -363,15 +371,16 @@ def reward_terms(*, success: bool, pressure: np.ndarray, pressure0: np.ndarray, 
         pressure: the modules' scaled pressures now; ``pressure0`` at the episode start.
         dz_m: change of the end-effector height over the step [m].
         config: thresholds and scales.
+        lost: the peg slipped out of the grip on this step.
 
-    Returns ``reward`` (+1 if success; else −0.5 if a pressure moved more than
-    ``pressure_threshold``; else ``height``), and ``success``, ``pressure_change``,
-    ``rubbing``, ``height``.
+    Returns ``reward`` (+1 if success; else ``lost_reward`` if lost; else −0.5 if a
+    pressure moved more than ``pressure_threshold``; else ``height``), and ``success``,
+    ``pressure_change``, ``rubbing``, ``height``.
     """
     change = float(np.max(np.abs(np.asarray(pressure) - np.asarray(pressure0))))
     rubbing = change > config.pressure_threshold
     height = config.height_reward * float(np.clip(dz_m / config.motion.step_m, -1.0, 1.0))
-    reward = 1.0 if success else (-0.5 if rubbing else height)
+    reward = 1.0 if success else (config.lost_reward if lost else (-0.5 if rubbing else height))
     return {"reward": reward, "success": float(success), "pressure_change": change,
             "rubbing": float(rubbing), "height": height}
 
