@@ -22,9 +22,13 @@ from drake_tacto.learning.extract_demos import (
 from drake_tacto.learning.extract_motion import ACTIONS
 from drake_tacto.learning.extract_pretrain import (
     PretrainConfig,
+    PretrainNet,
+    center_logits,
+    fold_standardization,
     init_q_network,
     load_pretrained,
     make_dqn,
+    peg_weights,
     pretrain,
     save_pretrained,
 )
@@ -121,6 +125,60 @@ class _SpacesOnly(gym.Env):
 
     def step(self, action):
         return np.zeros(OBS_SIZE, np.float32), 0.0, True, False, {}
+
+
+def _pressure_demos(seeds, rng):
+    """Demonstrations whose action follows a pad's pressure (std 0.01, as in the env) next to
+    features of std 1 that carry nothing."""
+    demos = []
+    for s in seeds:
+        d = synthetic_demo(T=40, seed=s)
+        d.observation[:, 5] = 0.09 + 0.01 * rng.normal(size=40)
+        d.actions = [ACTIONS[2] if p > 0.09 else ACTIONS[5] for p in d.observation[:, 5]]
+        demos.append(d)
+    return demos
+
+
+def test_pretraining_standardises_the_tactile_features_into_the_first_layer():
+    """Raw, the network memorises the noise and misses the pressure on new demonstrations;
+    standardised it learns the pressure; folded, it reads the raw observation exactly as the
+    standardised one did, and its logits are centred."""
+    rng = np.random.default_rng(0)
+    demos, held_out = _pressure_demos(range(4), rng), _pressure_demos(range(10, 14), rng)
+    Xh = torch.from_numpy(np.concatenate([d.observation for d in held_out]).astype(np.float32))
+    yh = torch.from_numpy(np.concatenate([d.action_indices() for d in held_out]))
+    nets = {s: pretrain(demos, PretrainConfig(epochs=100, seed=0, standardize=s)).net
+            for s in (False, True)}
+    with torch.no_grad():
+        acc = {s: float((n(Xh).argmax(dim=1) == yh).float().mean()) for s, n in nets.items()}
+    assert acc[False] < 0.6 and acc[True] > 0.9, acc
+    std = nets[True]
+    X = torch.from_numpy(np.concatenate([d.observation for d in demos]).astype(np.float32))
+    with torch.no_grad():  # centred: the DQN starts from Q-values of the rewards' scale
+        assert float(std(X).max(dim=1).values.mean()) == pytest.approx(0.0, abs=1e-5)
+    mu, sd = X.mean(0), torch.clamp(X.std(0, unbiased=False), min=0.005)
+    net = PretrainNet()
+    before = net((X - mu) / sd)
+    fold_standardization(net, mu.numpy(), sd.numpy())
+    torch.testing.assert_close(net(X), before, rtol=1e-4, atol=1e-4)
+
+
+def test_centring_the_logits_keeps_the_probabilities():
+    X = np.random.default_rng(1).normal(size=(50, OBS_SIZE)).astype(np.float32)
+    net = PretrainNet()
+    with torch.no_grad():
+        before = net.proba(torch.from_numpy(X))
+        center_logits(net, X)
+        torch.testing.assert_close(net.proba(torch.from_numpy(X)), before)
+        assert float(net(torch.from_numpy(X)).max(dim=1).values.mean()) == pytest.approx(
+            0.0, abs=1e-5)
+
+
+def test_every_peg_weighs_the_same_in_pretraining():
+    demos = [synthetic_demo(T=13, peg="vertical")] + [
+        synthetic_demo(T=30, seed=s, peg="curved") for s in range(4)]
+    w = peg_weights(demos)
+    assert w[:13].sum() == pytest.approx(w[13:].sum()) and w.mean() == pytest.approx(1.0)
 
 
 def test_q_network_after_initialisation_equals_the_pretrained_network():

@@ -2,10 +2,32 @@
 
 Network: dense 64 → 32 → 16 (ReLU) and a softmax layer over the 8 actions, trained with
 cross-entropy on the one-hot demonstration actions (features: the env observation of each
-recorded step). The layers are built with stable-baselines3's ``create_mlp``, exactly as the
-DQN's Q-network, so that the Q-network starts as a copy: its Q-values are the pretrained
-logits (the inputs of the softmax), and its greedy action is the pretrained network's most
-probable action.
+recorded step).
+
+Two things make the tactile part of the observation usable (``PretrainConfig``):
+
+- ``standardize``: the features are trained standardised (mean 0, std 1 over the training
+  steps; a std below ``min_std`` counts as ``min_std``), and the scaling is then folded into
+  the first layer's weights and bias, so the network still reads the raw observation and the
+  DQN's Q-network is the same architecture. Raw, the pressures (std 0.01) and ΔQ (std
+  0.0002–0.02) were invisible next to the positions (std 1 cm): the all-pegs network then
+  could not tell a slanted peg jamming from a curved one rising and pulled every slanted
+  peg with the curved moves (z+, pitch−) until it slipped out of the grip.
+- ``balance_pegs``: each peg's steps weigh the same in the loss in total (the vertical peg
+  has 3 demonstrations of 13–15 steps, the others 12 of 18–35).
+
+The softmax does not fix the logits' common offset; ``center_logits`` shifts the last bias so
+that the largest logit averages 0 over the training steps (the probabilities, hence the
+network's choices, do not change). The Q-network starts from these logits, so the offset is
+the Q-value the DQN first believes in: left at the ≈ +3.5 that training happened to give, every
+TD update pulls the chosen action's value toward r + γ·max Q, a drift of about
+0.1 − 0.25 · 3.5 per step whatever the move did, against a median gap of 1–1.6 to the second
+logit. Centred, the first TD errors are about the rewards themselves (+0.1 rising, −0.5
+rubbing or losing the peg).
+
+The layers are built with stable-baselines3's ``create_mlp``, exactly as the DQN's Q-network,
+so that the Q-network starts as a copy: its Q-values are the pretrained logits (the inputs of
+the softmax), and its greedy action is the pretrained network's most probable action.
 
 Weights are stored as safetensors (no pickle) next to a JSON file with the settings and the
 loss history.
@@ -58,6 +80,12 @@ class PretrainConfig:
     batch_size: int = 64
     learning_rate: float = 1e-3
     seed: int = 0
+    standardize: bool = True
+    """Train on standardised features and fold the scaling into the first layer."""
+    min_std: float = 0.005
+    """Floor of a feature's std in the standardisation (ΔQ's w varies by 2e-4)."""
+    balance_pegs: bool = True
+    """Weight each step by 1 / (its peg's steps) so that every peg weighs the same."""
 
 
 @dataclass
@@ -82,41 +110,76 @@ def dataset(demos: list[Demonstration]) -> tuple[np.ndarray, np.ndarray]:
     return X, y
 
 
+def peg_weights(demos: list[Demonstration]) -> np.ndarray:
+    """Per-step loss weights (N,), mean 1, that give every peg of ``demos`` the same total."""
+    pegs = np.concatenate([[d.peg] * d.n_steps for d in demos])
+    w = np.empty(len(pegs))
+    for p in set(pegs.tolist()):
+        mask = pegs == p
+        w[mask] = len(pegs) / (len(set(pegs.tolist())) * mask.sum())
+    return w.astype(np.float32)
+
+
 def pretrain(demos: list[Demonstration], config: PretrainConfig | None = None) -> PretrainResult:
     """Train the network on ``demos`` (cross-entropy on one-hot actions, Adam)."""
     config = config or PretrainConfig()
     X, y = dataset(demos)
+    w = peg_weights(demos) if config.balance_pegs else np.ones(len(y), dtype=np.float32)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a 15-64-32-16-8 network is fastest on one thread
     try:
-        return _train(X, y, config, sorted({d.peg for d in demos}))
+        return _train(X, y, w, config, sorted({d.peg for d in demos}))
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(X: np.ndarray, y: np.ndarray, config: PretrainConfig, pegs: list[str]
-           ) -> PretrainResult:
+def _train(X: np.ndarray, y: np.ndarray, w: np.ndarray, config: PretrainConfig,
+           pegs: list[str]) -> PretrainResult:
     gen = torch.Generator().manual_seed(int(config.seed))
     torch.manual_seed(int(config.seed))
     net = PretrainNet()
     opt = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
-    Xt, yt = torch.from_numpy(X), torch.from_numpy(y)
-    onehot = torch.nn.functional.one_hot(yt, len(ACTIONS)).float()
+    if config.standardize:
+        mu = X.mean(axis=0)
+        sd = np.maximum(X.std(axis=0), config.min_std)
+    else:
+        mu, sd = np.zeros(X.shape[1], np.float32), np.ones(X.shape[1], np.float32)
+    Xt, yt = torch.from_numpy((X - mu) / sd).float(), torch.from_numpy(y)
+    wt = torch.from_numpy(w)
     losses = []
     for _ in range(int(config.epochs)):
         perm = torch.randperm(len(Xt), generator=gen)
         total = 0.0
         for i in range(0, len(Xt), config.batch_size):
             idx = perm[i:i + config.batch_size]
-            loss = torch.nn.functional.cross_entropy(net(Xt[idx]), onehot[idx])
+            ce = torch.nn.functional.cross_entropy(net(Xt[idx]), yt[idx], reduction="none")
+            loss = (ce * wt[idx]).sum() / wt[idx].sum()
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += loss.item() * len(idx)
-        losses.append(total / len(Xt))
+            total += float((ce * wt[idx]).sum().detach())
+        losses.append(total / float(wt.sum()))
+    fold_standardization(net, mu, sd)
+    center_logits(net, X)
     with torch.no_grad():
-        acc = float((net(Xt).argmax(dim=1) == yt).float().mean())
+        acc = float((net(torch.from_numpy(X)).argmax(dim=1) == yt).float().mean())
     return PretrainResult(net, losses, acc, len(X), pegs)
+
+
+def center_logits(net: PretrainNet, X: np.ndarray) -> None:
+    """Shift the last layer's bias so that the largest logit averages 0 over ``X`` (in place)."""
+    with torch.no_grad():
+        offset = net(torch.from_numpy(np.asarray(X, dtype=np.float32))).max(dim=1).values.mean()
+        net.q_net[-1].bias -= offset
+
+
+def fold_standardization(net: PretrainNet, mean: np.ndarray, std: np.ndarray) -> None:
+    """Make ``net`` read raw features: first layer W x + b on (x − mean)/std, in place."""
+    first = net.q_net[0]
+    with torch.no_grad():
+        W = first.weight / torch.as_tensor(std, dtype=first.weight.dtype)
+        first.bias -= W @ torch.as_tensor(mean, dtype=first.weight.dtype)
+        first.weight.copy_(W)
 
 
 def save_pretrained(result: PretrainResult, path: str | Path) -> Path:
@@ -157,7 +220,10 @@ class DQNSettings:
     train_freq: int = 4
     target_update_interval: int = 8
     gamma: float = 0.75
-    learning_rate: float = 1e-3
+    learning_rate: float = 1e-4
+    """Adam step (the thesis gives none; SB3's DQN default). At 1e-3 the first 25 updates,
+    made mostly on the random moves of the ε ramp, replaced a pretrained network's pulls by
+    other moves before its first greedy episode was over."""
     learning_starts: int = 32
     buffer_size: int = 20_000
     exploration_steps_scratch: int = 200
