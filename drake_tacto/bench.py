@@ -16,7 +16,7 @@ from pydrake.systems.analysis import Simulator
 
 from drake_tacto import DIAGRAMS_DIR
 from drake_tacto.io import write_atomically
-from drake_tacto.scene import load_scenario
+from drake_tacto.scene import load_scenario, replace
 from drake_tacto.simulate import build_driven_diagram
 
 SCENES = ("arm_cuboid", "gripper_cylinder")
@@ -33,6 +33,45 @@ def time_run(scene_name: str, *, sensors: bool, duration_s: float, seed: int = 0
     start = time.perf_counter()
     simulator.AdvanceTo(warm_up + duration_s)
     return time.perf_counter() - start
+
+
+def segment_costs(scene_name: str, *, sensors: bool, seed: int = 0, min_length_s: float = 0.2,
+                  without_object: bool = False) -> list[dict[str, float]]:
+    """Wall time of each phase of a scene's default profile, and its contact load.
+
+    Phases run between the profiles' knots (merged until each lasts ``min_length_s``); for
+    each: ``t0_s``, ``t1_s``, ``wall_s`` and, at its end, the number of hydroelastic
+    contact surfaces, their faces (each one a contact constraint for SAP) and the point
+    contacts. ``without_object`` drops the scene's object (the same motions, less contact).
+    """
+    scenario = load_scenario(DIAGRAMS_DIR / f"{scene_name}.yaml")
+    if without_object:
+        scenario = replace(scenario, object_model="", directives=[
+            d for d in scenario.directives
+            if d.add_model is None or d.add_model.name != scenario.object_model])
+    diagram, scene = build_driven_diagram(scenario, seed=seed, sensors=sensors)
+    knots = sorted({0.25, scenario.duration_s} | {
+        t for p in scenario.profiles for t in p.t_s if 0.25 < t < scenario.duration_s})
+    bounds = [knots[0]]
+    for t in knots[1:]:
+        if t - bounds[-1] >= min_length_s - 1e-9 or t == knots[-1]:
+            bounds.append(t)
+    simulator = Simulator(diagram)
+    simulator.Initialize()
+    simulator.AdvanceTo(bounds[0])
+    plant = scene.plant
+    plant_context = plant.GetMyContextFromRoot(simulator.get_context())
+    rows = []
+    for t0, t1 in zip(bounds[:-1], bounds[1:], strict=True):
+        start = time.perf_counter()
+        simulator.AdvanceTo(t1)
+        wall = time.perf_counter() - start
+        contacts = plant.get_contact_results_output_port().Eval(plant_context)
+        faces = [contacts.hydroelastic_contact_info(i).contact_surface().num_faces()
+                 for i in range(contacts.num_hydroelastic_contacts())]
+        rows.append({"t0_s": t0, "t1_s": t1, "wall_s": wall, "surfaces": len(faces),
+                     "faces": sum(faces), "points": contacts.num_point_pair_contacts()})
+    return rows
 
 
 def replace_section(path: Path, name: str, body: str) -> None:
@@ -57,6 +96,7 @@ def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
         cores = os.sched_getaffinity(0)
         os.sched_setaffinity(0, {min(cores)})
     results: dict[str, dict[str, float]] = {}
+    phases: list[dict[str, float]] = []
     try:
         for name in SCENES:
             times: dict[str, list[float]] = {"bare": [], "full": []}
@@ -67,9 +107,15 @@ def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
             results[name] = {k: duration_s / min(v) for k, v in times.items()}
             results[name].update({f"{k}_median": duration_s / statistics.median(v)
                                   for k, v in times.items()})
+        for without_object in (False, True):
+            runs = [segment_costs(SCENES[0], sensors=False, without_object=without_object)
+                    for _ in range(repeats)]
+            phases += [dict(rows[0], wall_s=min(r["wall_s"] for r in rows),
+                            object=not without_object) for rows in zip(*runs, strict=True)]
     finally:
         if pinned:
             os.sched_setaffinity(0, cores)
+    time_step_s = load_scenario(DIAGRAMS_DIR / f"{SCENES[0]}.yaml").time_step_s
     rows = ["| scene | real-time factor, bare plant | with tactile sensors + Madgwick | "
             "sensing overhead | (medians: bare, sensing, overhead) |", "|---|---|---|---|---|"]
     for name, r in results.items():
@@ -87,6 +133,17 @@ def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
         "Targets: sensing overhead at most 15%; the arm scene at least 5x real time.",
         "",
         *rows,
+        "",
+        f"Where the time goes: {SCENES[0]}, bare plant, by phase of its profile (best of "
+        f"{repeats}); contacts at the end of each phase (each hydroelastic face is one SAP "
+        "contact constraint).",
+        "",
+        "| object | phase [s] | real-time factor | wall per 1 ms step [ms] | hydroelastic "
+        "surfaces (faces) | point contacts |",
+        "|---|---|---|---|---|---|",
+        *[f"| {'yes' if p['object'] else 'removed'} | {p['t0_s']:.2f}–{p['t1_s']:.2f} | {(p['t1_s'] - p['t0_s']) / p['wall_s']:.2f} | "
+          f"{1e3 * p['wall_s'] / ((p['t1_s'] - p['t0_s']) / time_step_s):.3f} | "
+          f"{p['surfaces']} ({p['faces']}) | {p['points']} |" for p in phases],
     ])
     replace_section(Path(out), "sim", body)
     print(body)

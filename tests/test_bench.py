@@ -1,6 +1,6 @@
 """The benchmark writes its section of BENCHMARKS.md and leaves the others alone."""
 
-from drake_tacto.bench import replace_section, run_benchmarks
+from drake_tacto.bench import replace_section, run_benchmarks, segment_costs
 
 
 def test_replace_section_keeps_other_sections(tmp_path):
@@ -22,3 +22,16 @@ def test_bench_measures_every_scene(tmp_path):
         assert r["bare"] > 0 and r["full"] > 0
     text = out.read_text()
     assert "| arm_cuboid |" in text and "| gripper_cylinder |" in text
+    assert "Where the time goes" in text and "| removed | 0.25–1.00 |" in text
+
+
+def test_segment_costs_count_the_contacts():
+    with_cuboid = segment_costs("arm_cuboid", sensors=False)
+    without = segment_costs("arm_cuboid", sensors=False, without_object=True)
+    assert [r["t1_s"] for r in with_cuboid] == [r["t1_s"] for r in without]
+    # Approach: the cuboid rests on the table (one surface); nothing touches without it.
+    assert with_cuboid[0]["surfaces"] == 1 and with_cuboid[0]["faces"] > 0
+    assert without[0]["surfaces"] == 0 and without[0]["faces"] == 0
+    # Held and lifted: both skins on the cuboid, which has left the table.
+    assert with_cuboid[-1]["surfaces"] == 2
+    assert all(r["wall_s"] > 0 for r in with_cuboid + without)
