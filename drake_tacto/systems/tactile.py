@@ -506,20 +506,19 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
                             s.get_body_velocities_input_port())
         builder.Connect(plant.get_body_spatial_accelerations_output_port(),
                         acc.get_body_accelerations_input_port())
-        mux = builder.AddNamedSystem(f"{mod.name}.tick_mux", Multiplexer([13, 6, 3, 3]))
-        builder.Connect(plant.get_state_output_port(mod.instance), mux.get_input_port(0))
-        builder.Connect(plant.get_generalized_contact_forces_output_port(mod.instance),
-                        mux.get_input_port(1))
-        builder.Connect(acc.get_measurement_output_port(), mux.get_input_port(2))
-        builder.Connect(gyro.get_measurement_output_port(), mux.get_input_port(3))
-        per_module.append(mux)
+        per_module.append((plant.get_state_output_port(mod.instance),
+                           plant.get_generalized_contact_forces_output_port(mod.instance),
+                           acc.get_measurement_output_port(), gyro.get_measurement_output_port()))
     bank = builder.AddNamedSystem(
         "tactile_sensors", TactileSensorBank(module_names=[m.name for m in modules],
                                              config=config, tick_s=tick_s, seed=seed))
     width = len(modules) * TICK_SIZE
-    tick = builder.AddNamedSystem("tactile.tick", Multiplexer([TICK_SIZE] * len(modules)))
-    for i, mux in enumerate(per_module):
-        builder.Connect(mux.get_output_port(), tick.get_input_port(i))
+    # One multiplexer for every module's tick (a second level of per-module ones cost 2-4
+    # more vector copies per tick). Per module: skin state 13, contact force 6, acc 3, gyro 3.
+    tick = builder.AddNamedSystem("tactile.tick", Multiplexer([13, 6, 3, 3] * len(modules)))
+    for i, ports in enumerate(per_module):
+        for j, port in enumerate(ports):
+            builder.Connect(port, tick.get_input_port(4 * i + j))
     n = bank.ticks_per_update
     # Two levels of staggered zero-order holds buffer the last n = k·l ticks with k + l − 2
     # C++ systems: level 1 (period k ticks, offsets 1..k−1) gives blocks of k ticks, level 2
