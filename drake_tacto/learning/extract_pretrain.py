@@ -23,7 +23,10 @@ the Q-value the DQN first believes in: left at the ≈ +3.5 that training happen
 TD update pulls the chosen action's value toward r + γ·max Q, a drift of about
 0.1 − 0.25 · 3.5 per step whatever the move did, against a median gap of 1–1.6 to the second
 logit. Centred, the first TD errors are about the rewards themselves (+0.1 rising, −0.5
-rubbing or losing the peg).
+rubbing or losing the peg). Measured on the slanted peg pretrained on all pegs it changed
+nothing (3, 4, 4 episodes to the first success on seeds 0–2 with and without it at the DQN's
+1e-4; at 1e-3 it did not prevent the collapse that the learning rate caused, see
+``DQNSettings.learning_rate``); it only removes an arbitrary offset from the Q-values.
 
 The layers are built with stable-baselines3's ``create_mlp``, exactly as the DQN's Q-network,
 so that the Q-network starts as a copy: its Q-values are the pretrained logits (the inputs of

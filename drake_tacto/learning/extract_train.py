@@ -201,7 +201,7 @@ PROFILES: dict[str, ExperimentProfile] = {
     "thesis": ExperimentProfile(),
     "reduced": ExperimentProfile(conditions=("none", "all"), seeds=(0, 1), max_episodes=30),
     # none/same/all on all pegs over 3 seeds, other/other_two on seed 0, a budget of 200
-    # episodes: 56 min on one core (a censored run costs 3-7 min; docs/results.md).
+    # episodes: 30 min on one core (a censored run costs 3-5 min; docs/results.md).
     "compact": ExperimentProfile(seeds=(0, 1, 2), max_episodes=200,
                                  condition_seeds={"other": (0,), "other_two": (0,)}),
     "smoke": ExperimentProfile(pegs=("vertical",), conditions=("none", "all"), seeds=(0,),
