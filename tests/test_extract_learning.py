@@ -198,6 +198,8 @@ def test_q_network_after_initialisation_equals_the_pretrained_network():
     assert scratch.exploration_fraction * 1000 == pytest.approx(200)
     assert (scratch.batch_size, scratch.train_freq.frequency, scratch.target_update_interval,
             scratch.gamma) == (32, 4, 8, 0.75)
+    # Adam 1e-4 in every condition (at 1e-3 the first updates erased the pretrained pulls).
+    assert scratch.learning_rate == model.learning_rate == 1e-4
     init_q_network(scratch, net)
     with torch.no_grad():
         torch.testing.assert_close(scratch.policy.q_net(x), logits, rtol=0, atol=0)
