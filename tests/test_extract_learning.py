@@ -324,4 +324,4 @@ def test_profile_grid_runs_seed_by_seed_and_honours_condition_seeds():
     assert p.grid() == [("vertical", "none", 0), ("vertical", "other", 0),
                         ("curved", "none", 0), ("curved", "other", 0),
                         ("vertical", "none", 1), ("curved", "none", 1)]
-    assert len(PROFILES["compact"].grid()) == 3 * 3 * 3 + 3 * 2
+    assert len(PROFILES["compact"].grid()) == 3 * 5 * 3

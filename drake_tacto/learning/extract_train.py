@@ -200,10 +200,9 @@ class ExperimentProfile:
 PROFILES: dict[str, ExperimentProfile] = {
     "thesis": ExperimentProfile(),
     "reduced": ExperimentProfile(conditions=("none", "all"), seeds=(0, 1), max_episodes=30),
-    # none/same/all on all pegs over 3 seeds, other/other_two on seed 0, a budget of 200
-    # episodes: 30 min on one core (a censored run costs 3-5 min; docs/results.md).
-    "compact": ExperimentProfile(seeds=(0, 1, 2), max_episodes=200,
-                                 condition_seeds={"other": (0,), "other_two": (0,)}),
+    # Every condition on every peg over 3 seeds, a budget of 200 episodes: about an hour on
+    # one core (a censored run costs 3-5 min; docs/results.md).
+    "compact": ExperimentProfile(seeds=(0, 1, 2), max_episodes=200),
     "smoke": ExperimentProfile(pegs=("vertical",), conditions=("none", "all"), seeds=(0,),
                                max_episodes=3, pretrain=PretrainConfig(epochs=20)),
 }
@@ -305,7 +304,9 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
             per.append(f"{c} {b:.1f}/{m:.1f} = {b / max(m, 1e-9):.2f}x (n={len(v)})")
         if per:
             lines.append("\nper condition, 'none' against it on the same pegs and seeds (the "
-                         "thesis' 178 against 48 is none against all): " + "; ".join(per))
+                         "thesis: 178 episodes without pretraining, 48 \"with pretraining on "
+                         "all objects\", read here as 'all'; its figure may pool every "
+                         "pretraining, as the line above does): " + "; ".join(per))
     return "\n".join(lines)
 
 
