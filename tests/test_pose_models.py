@@ -165,3 +165,17 @@ def test_weight_decay_shrinks_the_weights(windows):
         return sum(float((t.float() ** 2).sum()) for t in model.weight_tensors().values())
 
     assert weight_norm(0.5) < 0.8 * weight_norm(0.0)
+
+
+def test_a_fit_depends_on_its_seed_only(windows):
+    """The same seed gives the same model whatever was trained before it in the process."""
+    config = TrainConfig(epochs=2)
+    spec = _spec("gru", windows)
+    x = windows.gather()
+    first, _ = fit_model(spec, windows, config=config, device="cpu", seed=7)
+    fit_model(spec, windows, config=config, device="cpu", seed=8)
+    torch.rand(100)  # unrelated use of the global generator
+    again, _ = fit_model(spec, windows, config=config, device="cpu", seed=7)
+    np.testing.assert_array_equal(first.predict(x), again.predict(x))
+    other, _ = fit_model(spec, windows, config=config, device="cpu", seed=8)
+    assert not np.array_equal(first.predict(x), other.predict(x))

@@ -340,6 +340,7 @@ def fit_model(
             f"{spec.window} x {spec.n_features}"
         )
     start = time.perf_counter()
+    torch.manual_seed(seed)  # the initial weights too come from ``seed``, not from earlier fits
     model = build_model(spec, Standardizer.fit_windows(train), train.feature_names)
     if isinstance(model, LinearYawModel):
         history = _fit_linear(model, train, val)
