@@ -126,7 +126,7 @@ class EvalConfig:
 
     @classmethod
     def profile(cls, name: str) -> EvalConfig:
-        """``"full"`` (the thesis protocol), ``"cpu"`` (under an hour on one CPU core, on the
+        """``"full"`` (the thesis protocol), ``"cpu"`` (about an hour on one CPU core, on the
         full dataset) or ``"quick"`` (minutes on two CPU cores)."""
         if name not in PROFILES:
             raise ValueError(f"unknown profile {name!r}, expected one of {sorted(PROFILES)}")
@@ -135,11 +135,12 @@ class EvalConfig:
 
 PROFILES: dict[str, EvalConfig] = {
     "full": EvalConfig(),
-    # What one CPU core does in under an hour on the full dataset: the compact GRU (32)
-    # swept over windows, and at window 40 a reduced LSTM (128/64, the thesis' layer
-    # pattern, 18x the GRU's parameters) beside ridge and linear regression.
+    # What one CPU core does in about an hour on the full dataset: the compact GRU (32)
+    # swept over the thesis' windows (5..60 step 5), and at window 40 a reduced LSTM
+    # (128/64, the thesis' layer pattern, 18x the GRU's parameters) beside ridge and
+    # linear regression.
     "cpu": EvalConfig(
-        windows=(5, 10, 20, 40, 60),
+        windows=tuple(range(5, 61, 5)),
         iterations=2,
         sweep_models=("gru",),
         train=TrainConfig(epochs=40, learning_rate=1e-3),
