@@ -429,8 +429,7 @@ def _fit_recurrent(
     seed: int,
     progress: bool,
 ) -> TrainHistory:
-    torch.manual_seed(seed)
-    generator = torch.Generator().manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)  # batch order; fit_model seeded the weights
     net = model.to(device).net
     with torch.no_grad():
         net.head[-1].bias.fill_(float(train.y.mean()))
