@@ -284,7 +284,7 @@ def test_training_writes_checkpoints_and_resumes(tmp_path):
     model, tracker = train("vertical", pretrained=None, total_timesteps=24, seed=0,
                            out_dir=tmp_path, checkpoint_every=12, progress=False)
     assert (tmp_path / "checkpoints" / "dqn_24_steps.zip").is_file()
-    assert (tmp_path / "checkpoints" / "dqn_replay_buffer_24_steps.pkl").is_file()
+    assert (tmp_path / "checkpoints" / "dqn_replay_buffer_24_steps.npz").is_file()
     assert (tmp_path / "dqn_final.zip").is_file() and list((tmp_path / "tb").iterdir())
     resumed, _ = train("vertical", pretrained=None, total_timesteps=12, seed=0,
                        out_dir=tmp_path, resume=True, checkpoint_every=12, progress=False)

@@ -60,7 +60,7 @@ def test_bad_checkpoints(run_dir, tmp_path):
     other = PPO("MlpPolicy", gym.make("Pendulum-v1"), n_steps=8, batch_size=8)
     other.save(tmp_path / "pendulum.zip")
     assert zipfile.is_zipfile(tmp_path / "pendulum.zip")
-    with pytest.raises(CheckpointError, match="observation space"):
+    with pytest.raises(CheckpointError, match="observation_space"):
         load_model(tmp_path / "pendulum.zip")
 
 

@@ -99,9 +99,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         return 0
     if args.model is None:
         raise ValueError("evaluate needs --model (or --results)")
-    from stable_baselines3 import DQN
+    from drake_tacto.learning.extract_train import load_dqn
 
-    model = DQN.load(args.model, device="cpu")
+    model = load_dqn(args.model)
     rows = T.evaluate(model, args.peg, episodes=args.episodes, seed=args.seed)
     print(json.dumps(rows, indent=1))
     if args.html:

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
 from drake_tacto.envs.extract import ORIENTATIONS_DEG, make_peg_extraction_env
@@ -47,6 +47,7 @@ from drake_tacto.learning.extract_pretrain import (
     make_dqn,
     pretrain,
 )
+from drake_tacto.learning.sb3_io import load_replay_buffer, load_sb3, save_replay_buffer
 
 CONDITIONS = ("none", "same", "other", "other_two", "all")
 MAX_EPISODE_STEPS = 40
@@ -105,6 +106,42 @@ class EpisodeTracker(BaseCallback):
         self._bar.close()
 
 
+class SafeCheckpoints(BaseCallback):
+    """Every ``every`` steps: ``dqn_<n>_steps.zip`` and ``dqn_replay_buffer_<n>_steps.npz``.
+
+    Both are written through a temporary file and a rename; the buffer is plain arrays
+    (:func:`~drake_tacto.learning.sb3_io.save_replay_buffer`), not SB3's pickle.
+    """
+
+    def __init__(self, every: int, folder: Path) -> None:
+        super().__init__()
+        self.every, self.folder = int(every), Path(folder)
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.every == 0:
+            n = self.model.num_timesteps
+            self.folder.mkdir(parents=True, exist_ok=True)
+            tmp = self.folder / f".dqn_{n}_steps.tmp.zip"
+            self.model.save(tmp)
+            tmp.replace(self.folder / f"dqn_{n}_steps.zip")
+            save_replay_buffer(self.model, self.folder / f"dqn_replay_buffer_{n}_steps.npz")
+        return True
+
+
+def load_dqn(path: str | Path, env: Any = None, *, settings: DQNSettings | None = None) -> Any:
+    """A DQN checkpoint loaded without unpickling (spaces from ``env`` or a vertical-peg env)."""
+    from stable_baselines3 import DQN
+
+    s = settings or DQNSettings()
+    if env is None:
+        probe = make_train_env("vertical")
+        spaces = {"observation_space": probe.observation_space,
+                  "action_space": probe.action_space}
+        probe.close()
+        return load_sb3(DQN, path, **spaces, train_freq=(s.train_freq, "step"))
+    return load_sb3(DQN, path, env, train_freq=(s.train_freq, "step"))
+
+
 def training_orientations(peg: str) -> tuple[float, ...]:
     """Hole orientations [deg] of an experiment's episodes: those of the peg's demonstrations."""
     return (0.0,) if peg == "vertical" else ORIENTATIONS_DEG
@@ -129,7 +166,6 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
 
     ``resume`` continues from the newest checkpoint in ``out_dir/checkpoints``.
     """
-    from stable_baselines3 import DQN
 
     out = Path(out_dir)
     ckpt_dir = out / "checkpoints"
@@ -140,16 +176,15 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
                        key=lambda p: int(p.stem.split("_")[-2]))
         if not ckpts:
             raise FileNotFoundError(f"{ckpt_dir}: no checkpoint to resume from")
-        model = DQN.load(ckpts[-1], env=env, device="cpu")
-        buf = ckpts[-1].with_name(ckpts[-1].stem.replace("dqn_", "dqn_replay_buffer_") + ".pkl")
+        model = load_dqn(ckpts[-1], env, settings=settings)
+        buf = ckpts[-1].with_name(ckpts[-1].stem.replace("dqn_", "dqn_replay_buffer_") + ".npz")
         if buf.is_file():
-            model.load_replay_buffer(buf)
+            load_replay_buffer(model, buf)
     if model is None:
         model = make_dqn(env, pretrained=pretrained, total_timesteps=total_timesteps, seed=seed,
                          settings=settings, tensorboard_log=str(out / "tb"))
     tracker = EpisodeTracker(total_timesteps=total_timesteps, progress=progress)
-    ckpt = CheckpointCallback(save_freq=checkpoint_every, save_path=str(ckpt_dir),
-                              name_prefix="dqn", save_replay_buffer=True)
+    ckpt = SafeCheckpoints(checkpoint_every, ckpt_dir)
     model.learn(total_timesteps=total_timesteps, callback=[tracker, ckpt],
                 reset_num_timesteps=not resume, tb_log_name="dqn")
     model.save(out / "dqn_final.zip")

@@ -26,7 +26,6 @@ from __future__ import annotations
 import csv
 import json
 import time
-import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,9 @@ import gymnasium as gym
 import numpy as np
 
 from drake_tacto.io import atomic_write, write_atomically
+from drake_tacto.learning.sb3_io import CheckpointError, load_sb3
+
+__all__ = ["CheckpointError", "TrainConfig", "load_model", "train"]
 
 ENV_ID = "drake_tacto/GraspApproach-v0"
 
@@ -80,10 +82,6 @@ class TrainConfig:
         return self.n_steps // self.n_envs
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that is missing, corrupt or made for other spaces."""
-
-
 def make_env(env_kwargs: dict[str, Any] | None = None) -> gym.Env:
     """One monitored grasp env (TimeLimit 50 from the registration)."""
     from stable_baselines3.common.monitor import Monitor
@@ -118,7 +116,10 @@ def latest_checkpoint(out_dir: Path) -> Path | None:
 
 
 def load_model(path: str | Path, env: gym.Env | None = None, *, device: str = "cpu") -> Any:
-    """Loads an SB3 PPO zip; checks it against ``env``'s spaces (default: a fresh env's).
+    """Loads an SB3 PPO zip without unpickling (:func:`~drake_tacto.learning.sb3_io.load_sb3`).
+
+    ``env`` (a gymnasium env or a VecEnv) supplies the spaces the file must match; default:
+    a fresh grasp task's.
 
     Raises:
         CheckpointError: missing file, not a valid SB3 zip (corrupt or truncated), not a
@@ -126,43 +127,14 @@ def load_model(path: str | Path, env: gym.Env | None = None, *, device: str = "c
     """
     from stable_baselines3 import PPO
 
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint not found")
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(f"{path}: not a zip file (corrupt or not an SB3 checkpoint)")
-    try:
-        with zipfile.ZipFile(path) as z:
-            names = set(z.namelist())
-            bad = z.testzip()
-        if bad is not None or not {"data", "policy.pth"} <= names:
-            raise CheckpointError(f"{path}: damaged SB3 checkpoint (member {bad!r}; has "
-                                  f"{sorted(names)})")
-        model = PPO.load(path, device=device)
-    except CheckpointError:
-        raise
-    except Exception as err:  # SB3/torch raise many types on a corrupt file
-        raise CheckpointError(f"{path}: cannot load as a PPO checkpoint: {err}") from None
     if env is None:
         import drake_tacto.envs  # noqa: F401
         from drake_tacto.envs.grasp import GraspApproachTask
 
         task = GraspApproachTask()
-        obs_space, act_space = task.observation_space, task.action_space
-    else:
-        obs_space, act_space = env.observation_space, env.action_space
-    for name, mine, theirs in (("observation", obs_space, model.observation_space),
-                               ("action", act_space, model.action_space)):
-        if not _same_box(mine, theirs):
-            raise CheckpointError(f"{path}: {name} space {theirs} does not match the "
-                                  f"environment's {mine}")
-    return model
-
-
-def _same_box(a: gym.Space, b: gym.Space) -> bool:
-    if not (isinstance(a, gym.spaces.Box) and isinstance(b, gym.spaces.Box)):
-        return a == b
-    return (a.shape == b.shape and np.allclose(a.low, b.low) and np.allclose(a.high, b.high))
+        return load_sb3(PPO, path, observation_space=task.observation_space,
+                        action_space=task.action_space, device=device)
+    return load_sb3(PPO, path, env, device=device)
 
 
 def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) -> list[Any]:
