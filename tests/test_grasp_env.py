@@ -28,7 +28,7 @@ def env():
 
 
 def obs_of(baro=(1.0, 1.0), tilt=(0.0, 0.0)):
-    o = np.zeros(12)
+    o = np.zeros(grasp_module.OBS_SIZE)
     o[4:6] = baro
     o[6], o[9] = tilt
     return o
@@ -102,6 +102,16 @@ def test_seed_determinism_and_clipping(env):
     assert rollout(8)[0].shape != a.shape or not np.array_equal(rollout(8)[0], a)
     if "action_clipped" in info:
         assert info["action_clipped"]
+
+
+def test_observation_carries_the_last_correction_and_the_target_offset(env):
+    obs, info = env.reset(seed=3)
+    np.testing.assert_array_equal(obs[12:14], [0.0, 0.0])
+    obs, _, _, _, info = env.step(np.array([-0.3], dtype=np.float32))
+    assert obs[12] == pytest.approx(-0.3)
+    offset = (info["y_target_m"] - info["y_estimate_m"]) / CONFIG.max_offset_m
+    assert offset == pytest.approx(-0.3 * CONFIG.step_m / CONFIG.max_offset_m, abs=1e-6)
+    assert obs[13] == pytest.approx(offset, abs=1e-6)
 
 
 def test_bad_actions_and_truncation(env, monkeypatch):

@@ -14,15 +14,22 @@ Action             Box([-1], [1]) float32: correction a; the next target is
                    values are clipped (``info["action_clipped"]``); NaN or inf raise
                    ValueError. The target stays within ``max_offset_m`` of the estimate
                    and within the workspace, |y| <= ``workspace_y_m``.
-Observation        Box float32 (12), the sensors at the grasp moment (end of the close
-                   phase) of the last attempt; at reset the no-contact values:
+Observation        Box float32 (14), the sensors at the grasp moment (end of the close
+                   phase) of the last attempt and the robot's own last command; at reset
+                   the no-contact values and zeros:
                    [0:4] joint efforts j1..j4 [N·m] (``arm.efforts_Nm``);
                    [4:6] barometer level of module_left, module_right: counts divided by
                    the module's counts at home (1 = no contact);
                    [6:9], [9:12] tilt of each module's chip: its Madgwick orientation
                    (``<m>.q_WC``) against its rest orientation on the arm from the
                    joint encoders' forward kinematics, a rotation vector in the chip
-                   frame [rad] (heading-free, see :func:`tilt_vector`).
+                   frame [rad] (heading-free, see :func:`tilt_vector`);
+                   [12] the last correction a (clipped; 0 before the first attempt);
+                   [13] the target's offset from the camera estimate,
+                   ``(y_target - y_est) / max_offset_m`` in [-1, 1]. The last two are the
+                   robot's own commands, not the object's pose: without them the
+                   memoryless policy cannot tell a first contact from the return of an
+                   overshoot and loops between the two edges of the cuboid.
 Reward             thesis eq. (reward): +0.5 lifted and held (d, success); otherwise −0.1
                    for one of: one-sided (c) exactly one barometer level above
                    1 + ``pressure_rise``; collision (a) a tilt above
@@ -91,7 +98,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_SCENE = REPO_ROOT / "diagrams" / "arm_cuboid.yaml"
 JAWS_DOWN_PITCH_RAD = np.pi / 2
 GRIPPER_OPEN_M = 0.019
-OBS_SIZE = 12
+OBS_SIZE = 14
 MODULES = ("module_left", "module_right")
 MAX_EPISODE_STEPS = 50
 OUTCOMES = ("success", "collision", "one_sided", "no_grasp")
@@ -271,7 +278,7 @@ class GraspAttemptSequencer(LeafSystem):
     ``y += step_m * a`` and solves the IK of the hover and grasp poses; then it runs the
     phases of the module docstring with a periodic update every ``tick_s``. Outputs are
     state: ``arm.q_cmd`` [4, rad] and ``gripper.q_cmd`` [1, m] for the scene,
-    ``observation`` [12] as in the module docstring (latched at the grasp moment),
+    ``observation`` [14] as in the module docstring (latched at the grasp moment),
     ``attempt_state`` [y_target (m), attempts started, guard stopped (0/1)].
 
     With a policy that updates at t = k T (``LearnedPolicySystem`` with
@@ -305,9 +312,10 @@ class GraspAttemptSequencer(LeafSystem):
                              for m in MODULES]
         self._arm_cmd = self.DeclareDiscreteState(self._home_q.copy())
         self._grip_cmd = self.DeclareDiscreteState([GRIPPER_OPEN_M])
-        self._obs = self.DeclareDiscreteState(np.r_[np.zeros(4), 1.0, 1.0, np.zeros(6)])
+        self._obs = self.DeclareDiscreteState(np.r_[np.zeros(4), 1.0, 1.0, np.zeros(8)])
         # Internal (see the _Y_EST... indices): y_est, y_target, attempts started, guard
-        # stop, home samples, home baro (2), q_from, q_hover, q_grasp, q_lift_from, eff_ref.
+        # stop, home samples, home baro (2), q_from, q_hover, q_grasp, q_lift_from, eff_ref,
+        # the last action.
         self._mem = self.DeclareDiscreteState(np.zeros(_MEM_SIZE))
         self.DeclareStateOutputPort("arm.q_cmd", self._arm_cmd)
         self.DeclareStateOutputPort("gripper.q_cmd", self._grip_cmd)
@@ -333,7 +341,7 @@ class GraspAttemptSequencer(LeafSystem):
         ctx.get_mutable_discrete_state(self._arm_cmd).SetFromVector(self._home_q)
         ctx.get_mutable_discrete_state(self._grip_cmd).SetFromVector([GRIPPER_OPEN_M])
         ctx.get_mutable_discrete_state(self._obs).SetFromVector(
-            np.r_[nominal_efforts_Nm, 1.0, 1.0, np.zeros(6)])
+            np.r_[nominal_efforts_Nm, 1.0, 1.0, np.zeros(8)])
 
     def y_target(self, root_context: Context) -> float:
         """The current target along y [m]."""
@@ -425,6 +433,7 @@ class GraspAttemptSequencer(LeafSystem):
         y = float(np.clip(y, mem[_Y_EST] - c.max_offset_m, mem[_Y_EST] + c.max_offset_m))
         y = float(np.clip(y, -c.workspace_y_m, c.workspace_y_m))
         mem[_Y_TARGET] = y
+        mem[_A_LAST] = a
         mem[_N] += 1
         mem[_GUARD] = 0.0
         mem[_Q_FROM:_Q_FROM + 4] = cmd[:4]
@@ -441,7 +450,9 @@ class GraspAttemptSequencer(LeafSystem):
         rot = [tilt_vector(q_wc[4 * m:4 * m + 4],
                            f.CalcPoseInWorld(self._fk_context).rotation().matrix())
                for m, f in enumerate(self._rest_frames)]
-        obs = np.r_[self._efforts.Eval(context), np.nan_to_num(level, nan=1.0), *rot]
+        offset = (mem[_Y_TARGET] - mem[_Y_EST]) / self.config.max_offset_m
+        obs = np.r_[self._efforts.Eval(context), np.nan_to_num(level, nan=1.0), *rot,
+                    mem[_A_LAST], offset]
         return np.nan_to_num(obs)
 
 
@@ -453,7 +464,8 @@ def _lerp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
 _Y_EST, _Y_TARGET, _N, _GUARD, _HOME_N = 0, 1, 2, 3, 4
 _HOME_BARO = 5
 _Q_FROM, _Q_HOVER, _Q_GRASP, _Q_LIFT, _EFF_REF = 7, 11, 15, 19, 23
-_MEM_SIZE = 27
+_A_LAST = 27
+_MEM_SIZE = 28
 
 
 # ---------------------------------------------------------------- scene + task
@@ -583,8 +595,10 @@ class GraspApproachTask(Task):
         self.config = config or GraspConfig()
         self.config.validate()
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
-        high = np.r_[np.full(4, 4.1), np.full(2, 4.0), np.full(6, np.pi)].astype(np.float32)
-        low = np.r_[np.full(4, -4.1), np.zeros(2), np.full(6, -np.pi)].astype(np.float32)
+        high = np.r_[np.full(4, 4.1), np.full(2, 4.0), np.full(6, np.pi),
+                     np.ones(2)].astype(np.float32)
+        low = np.r_[np.full(4, -4.1), np.zeros(2), np.full(6, -np.pi),
+                    -np.ones(2)].astype(np.float32)
         self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
         self.systems: GraspSystems | None = None
         self._episode: dict[str, float] = {}
