@@ -47,7 +47,12 @@ from drake_tacto.learning.extract_pretrain import (
     make_dqn,
     pretrain,
 )
-from drake_tacto.learning.sb3_io import load_replay_buffer, load_sb3, save_replay_buffer
+from drake_tacto.learning.sb3_io import (
+    load_replay_buffer,
+    load_sb3,
+    save_replay_buffer,
+    save_sb3,
+)
 
 CONDITIONS = ("none", "same", "other", "other_two", "all")
 MAX_EPISODE_STEPS = 40
@@ -120,10 +125,7 @@ class SafeCheckpoints(BaseCallback):
     def _on_step(self) -> bool:
         if self.n_calls % self.every == 0:
             n = self.model.num_timesteps
-            self.folder.mkdir(parents=True, exist_ok=True)
-            tmp = self.folder / f".dqn_{n}_steps.tmp.zip"
-            self.model.save(tmp)
-            tmp.replace(self.folder / f"dqn_{n}_steps.zip")
+            save_sb3(self.model, self.folder / f"dqn_{n}_steps.zip")
             save_replay_buffer(self.model, self.folder / f"dqn_replay_buffer_{n}_steps.npz")
         return True
 
@@ -187,7 +189,7 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
     ckpt = SafeCheckpoints(checkpoint_every, ckpt_dir)
     model.learn(total_timesteps=total_timesteps, callback=[tracker, ckpt],
                 reset_num_timesteps=not resume, tb_log_name="dqn")
-    model.save(out / "dqn_final.zip")
+    save_sb3(model, out / "dqn_final.zip")
     return model, tracker
 
 

@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 
 from drake_tacto.io import atomic_write, write_atomically
-from drake_tacto.learning.sb3_io import CheckpointError, load_sb3
+from drake_tacto.learning.sb3_io import CheckpointError, load_sb3, save_sb3
 
 __all__ = ["CheckpointError", "TrainConfig", "load_model", "train"]
 
@@ -201,7 +201,7 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
         def _on_step(self) -> bool:
             if self.model.num_timesteps - self.last >= cfg.checkpoint_every:
                 self.last = self.model.num_timesteps
-                path = save_model(self.model, out_dir / "checkpoints" /
+                path = save_sb3(self.model, out_dir / "checkpoints" /
                                   f"ppo_{self.model.num_timesteps}_steps.zip")
                 wall = prior_wall_s + time.perf_counter() - t0  # survives a crash
                 write_atomically(path.with_suffix(".json"), json.dumps(
@@ -213,16 +213,6 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
             return True
 
     return [Progress(), Episodes(), Checkpoints()]
-
-
-def save_model(model: Any, path: Path) -> Path:
-    """``model.save`` through a temporary file and a rename (no half-written zips)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.zip")
-    model.save(tmp)
-    tmp.replace(path)
-    return path
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict[str, Any]:
@@ -261,7 +251,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict
             model.learn(remaining, callback=_callbacks(cfg, out_dir, prior_wall, t0),
                         reset_num_timesteps=False, tb_log_name="ppo")
         wall = time.perf_counter() - t0
-        save_model(model, out_dir / "final_model.zip")
+        save_sb3(model, out_dir / "final_model.zip")
     finally:
         env.close()
     done = model.num_timesteps - steps0

@@ -200,6 +200,16 @@ def load_sb3(algo: type, path: str | Path, env: gym.Env | Any | None = None, *,
                               f"{err}") from None
 
 
+def save_sb3(model: Any, path: str | Path) -> Path:
+    """``model.save`` through a temporary file and a rename (no half-written zips)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.zip")
+    model.save(tmp)
+    tmp.replace(path)
+    return path
+
+
 def save_replay_buffer(model: Any, path: str | Path) -> Path:
     """The model's replay buffer as an ``.npz`` of plain arrays (atomic)."""
     buf = model.replay_buffer
