@@ -175,7 +175,7 @@ def safe_custom_objects(path: str | Path, algo: type, observation_space: gym.Spa
     return custom
 
 
-def load_sb3(algo: type, path: str | Path, env: gym.Env | Any | None = None, *,
+def load_sb3(algo: type, path: str | Path, env: Any = None, *,
              observation_space: gym.Space | None = None, action_space: gym.Space | None = None,
              device: str = "cpu", train_freq: tuple[int, str] = (4, "step")) -> Any:
     """``algo.load(path)`` (PPO or DQN) without unpickling anything from the file.
