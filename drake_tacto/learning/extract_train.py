@@ -168,7 +168,6 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
 
     ``resume`` continues from the newest checkpoint in ``out_dir/checkpoints``.
     """
-
     out = Path(out_dir)
     ckpt_dir = out / "checkpoints"
     env = make_train_env(peg, orientation_deg)

@@ -202,7 +202,7 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
             if self.model.num_timesteps - self.last >= cfg.checkpoint_every:
                 self.last = self.model.num_timesteps
                 path = save_sb3(self.model, out_dir / "checkpoints" /
-                                  f"ppo_{self.model.num_timesteps}_steps.zip")
+                                f"ppo_{self.model.num_timesteps}_steps.zip")
                 wall = prior_wall_s + time.perf_counter() - t0  # survives a crash
                 write_atomically(path.with_suffix(".json"), json.dumps(
                     {"attempts": int(self.model.num_timesteps),

@@ -202,12 +202,7 @@ def load_sb3(algo: type, path: str | Path, env: Any = None, *,
 
 def save_sb3(model: Any, path: str | Path) -> Path:
     """``model.save`` through a temporary file and a rename (no half-written zips)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.zip")
-    model.save(tmp)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, model.save)
 
 
 def save_replay_buffer(model: Any, path: str | Path) -> Path:
