@@ -286,6 +286,12 @@ def test_training_writes_checkpoints_and_resumes(tmp_path):
     assert (tmp_path / "checkpoints" / "dqn_24_steps.zip").is_file()
     assert (tmp_path / "checkpoints" / "dqn_replay_buffer_24_steps.npz").is_file()
     assert (tmp_path / "dqn_final.zip").is_file() and list((tmp_path / "tb").iterdir())
+    from drake_tacto.learning.extract_train import load_dqn
+
+    back = load_dqn(tmp_path / "dqn_final.zip")  # no env: the spaces come from the task
+    obs = model.observation_space.sample()
+    np.testing.assert_allclose(back.q_net(back.q_net.obs_to_tensor(obs)[0]).detach().numpy(),
+                               model.q_net(model.q_net.obs_to_tensor(obs)[0]).detach().numpy())
     resumed, _ = train("vertical", pretrained=None, total_timesteps=12, seed=0,
                        out_dir=tmp_path, resume=True, checkpoint_every=12, progress=False)
     assert resumed.num_timesteps == 36 and resumed.replay_buffer.size() > 24  # buffer kept

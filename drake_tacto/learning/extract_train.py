@@ -36,7 +36,11 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm import tqdm
 
-from drake_tacto.envs.extract import ORIENTATIONS_DEG, make_peg_extraction_env
+from drake_tacto.envs.extract import (
+    ORIENTATIONS_DEG,
+    PegExtractionTask,
+    make_peg_extraction_env,
+)
 from drake_tacto.io import atomic_write
 from drake_tacto.learning.extract_demos import Demonstration, load_demos
 from drake_tacto.learning.extract_pegs import PEG_NAMES
@@ -131,16 +135,14 @@ class SafeCheckpoints(BaseCallback):
 
 
 def load_dqn(path: str | Path, env: Any = None, *, settings: DQNSettings | None = None) -> Any:
-    """A DQN checkpoint loaded without unpickling (spaces from ``env`` or a vertical-peg env)."""
+    """A DQN checkpoint loaded without unpickling (spaces from ``env`` or from the task)."""
     from stable_baselines3 import DQN
 
     s = settings or DQNSettings()
-    if env is None:
-        probe = make_train_env("vertical")
-        spaces = {"observation_space": probe.observation_space,
-                  "action_space": probe.action_space}
-        probe.close()
-        return load_sb3(DQN, path, **spaces, train_freq=(s.train_freq, "step"))
+    if env is None:  # the task defines its spaces without building a scene
+        task = PegExtractionTask()
+        return load_sb3(DQN, path, observation_space=task.observation_space,
+                        action_space=task.action_space, train_freq=(s.train_freq, "step"))
     return load_sb3(DQN, path, env, train_freq=(s.train_freq, "step"))
 
 
