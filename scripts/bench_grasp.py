@@ -58,10 +58,14 @@ def training_line(run: Path) -> str:
     s = json.loads(summary.read_text())
     cfg = json.loads((run / "train_config.json").read_text()) if (
         run / "train_config.json").exists() else {}
-    return (f"Training (`drake-tacto grasp train`, {s['n_envs']} workers, nice 10, machine "
-            f"shared): {s['attempts']} attempts in {s['wall_time_total_s'] / 60:.1f} min wall "
-            f"time ({s.get('attempts_per_s')} attempts/s in the last session; "
-            f"n_steps {cfg.get('n_steps')}, lr {cfg.get('learning_rate')}).")
+    resumed = " (resumed; total over its sessions)" if s.get("resumed_from") else ""
+    return (f"Full training run (`drake-tacto grasp train --out {run}`, {s['n_envs']} "
+            f"SubprocVecEnv workers, n_steps {cfg.get('n_steps')}, lr "
+            f"{cfg.get('learning_rate')}, seed {cfg.get('seed')}, training env "
+            f"{cfg.get('env_kwargs')}): {s['attempts']} attempts in "
+            f"{s['wall_time_total_s'] / 60:.1f} min wall time{resumed}, "
+            f"{s.get('attempts_per_s')} attempts/s on average. Slower than the random-action "
+            f"rate above once the policy grasps: contact attempts cost more.")
 
 
 def main() -> None:

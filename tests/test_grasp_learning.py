@@ -35,6 +35,9 @@ def test_short_ppo_run_and_resume(run_dir):
     assert (run_dir / "final_model.zip").is_file()
     assert (run_dir / "learning_curves.png").is_file()
     assert latest_checkpoint(run_dir).name == "ppo_8_steps.zip"
+    # training draws the camera error wider than the env's default (TRAIN_ENV_KWARGS)
+    used = json.loads((run_dir / "train_config.json").read_text())["env_kwargs"]
+    assert used == {"error_std_m": 0.03} and GraspConfig().error_std_m == 0.02
     sidecar = json.loads((run_dir / "checkpoints" / "ppo_8_steps.json").read_text())
     cfg = TrainConfig(total_timesteps=12, n_envs=1, n_steps=4, batch_size=4, n_epochs=1,
                       checkpoint_every=4)
@@ -124,3 +127,15 @@ def test_training_goes_on_after_a_simulation_failure():
     assert model.num_timesteps == 8
     assert any("solver failure injected" in str(i.get("failure", "")) for i in infos)
     vec.close()
+
+
+def test_train_cli_smoke_run_writes_a_loadable_model(tmp_path):
+    from drake_tacto.cli import main
+
+    out = tmp_path / "cli_run"
+    assert main(["grasp", "train", "--test", "--n-envs", "1", "--out", str(out),
+                 "--error-std-m", "0.025"]) == 0
+    used = json.loads((out / "train_config.json").read_text())
+    assert used["env_kwargs"] == {"error_std_m": 0.025} and used["n_steps"] == 8
+    model = load_model(out / "final_model.zip")
+    assert model.num_timesteps == 16

@@ -4,7 +4,8 @@ Training (:func:`train`): stable-baselines3 PPO, ``MlpPolicy`` with two hidden l
 (thesis), a rollout of ``n_steps`` = 2048 attempts per policy update in total (thesis:
 2048 steps per training iteration), i.e. ``2048 // n_envs`` per environment, over
 ``n_envs`` SubprocVecEnv workers (one process per core). The rest are SB3's defaults,
-spelled out in :class:`TrainConfig`. Outputs under ``out_dir``:
+spelled out in :class:`TrainConfig`. The training envs draw the camera error wider than the
+env's default (:data:`TRAIN_ENV_KWARGS`). Outputs under ``out_dir``:
 
 - ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every`` attempts (with a
   ``.json`` sidecar: training wall time so far); a new run in the same folder resumes from
@@ -40,13 +41,18 @@ __all__ = ["CheckpointError", "TrainConfig", "load_model", "train"]
 
 ENV_ID = "drake_tacto/GraspApproach-v0"
 
+TRAIN_ENV_KWARGS: dict[str, Any] = {"error_std_m": 0.03}
+"""Training draws the camera error with σ 0.03 m, wider than the env's and the evaluation's
+0.02 m: at 0.02 m the far misses (beyond 2σ) are 5% of the episodes and a policy trained on
+them looped there (docs/results.md)."""
+
 
 @dataclass
 class TrainConfig:
     """PPO settings (SB3 names; defaults are SB3's unless the thesis says otherwise)."""
 
-    total_timesteps: int = 20480
-    """Attempts to train for in total, across workers (10 rollouts of 2048)."""
+    total_timesteps: int = 16384
+    """Attempts to train for in total, across workers (8 rollouts of 2048)."""
     n_envs: int = 2
     """SubprocVecEnv workers (one per core); 1 runs in-process (DummyVecEnv)."""
     n_steps: int = 2048
@@ -71,8 +77,8 @@ class TrainConfig:
     """Seeds PPO (torch) and the workers' episodes (worker i: seed + i at its first reset)."""
     checkpoint_every: int = 1024
     """Attempts between checkpoints (total over workers)."""
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    """GraspConfig overrides for the training envs."""
+    env_kwargs: dict[str, Any] = field(default_factory=lambda: dict(TRAIN_ENV_KWARGS))
+    """GraspConfig overrides for the training envs (default :data:`TRAIN_ENV_KWARGS`)."""
     device: str = "cpu"
 
     def per_env_steps(self) -> int:

@@ -17,22 +17,23 @@ def _env_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return kwargs
 
 
-def _add_env_options(p: argparse.ArgumentParser) -> None:
+def _add_env_options(p: argparse.ArgumentParser, *, error_std_default: str = "0.02") -> None:
     p.add_argument("--step-m", type=float, default=None,
                    help="target correction per unit action [m] (default 0.04; thesis 0.005)")
     p.add_argument("--error-std-m", type=float, default=None,
-                   help="camera error standard deviation along y [m] (default 0.02)")
+                   help=f"camera error standard deviation along y [m] (default "
+                   f"{error_std_default})")
     p.add_argument("--error-mean-m", type=float, default=None,
                    help="camera error mean along y [m] (default 0)")
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from drake_tacto.learning.grasp import TrainConfig, train
+    from drake_tacto.learning.grasp import TRAIN_ENV_KWARGS, TrainConfig, train
 
     cfg = TrainConfig(total_timesteps=args.total_timesteps, n_envs=args.n_envs,
                       n_steps=args.n_steps, seed=args.seed,
-                      checkpoint_every=args.checkpoint_every,
-                      learning_rate=args.learning_rate, env_kwargs=_env_kwargs(args))
+                      checkpoint_every=args.checkpoint_every, learning_rate=args.learning_rate,
+                      env_kwargs={**TRAIN_ENV_KWARGS, **_env_kwargs(args)})
     if args.test:  # a smoke run: two tiny rollouts
         cfg.total_timesteps, cfg.n_steps, cfg.batch_size, cfg.checkpoint_every = 16, 8, 8, 8
     summary = train(cfg, args.out, resume=not args.no_resume)
@@ -91,8 +92,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("train", help="PPO on drake_tacto/GraspApproach-v0 (resumes)")
     p.add_argument("--out", type=Path, default=Path("runs/grasp"), help="run folder")
-    p.add_argument("--total-timesteps", type=int, default=20480,
-                   help="attempts in total over all workers (default 20480 = 10 rollouts)")
+    p.add_argument("--total-timesteps", type=int, default=16384,
+                   help="attempts in total over all workers (default 16384 = 8 rollouts)")
     p.add_argument("--n-envs", type=int, default=2, help="SubprocVecEnv workers (default 2)")
     p.add_argument("--n-steps", type=int, default=2048,
                    help="attempts per PPO rollout over all workers (thesis and default 2048)")
@@ -102,7 +103,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-resume", action="store_true",
                    help="start afresh even if the folder has checkpoints")
     p.add_argument("--test", action="store_true", help="16-attempt smoke run")
-    _add_env_options(p)
+    _add_env_options(p, error_std_default="0.03 for training; the env's is 0.02")
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate", help="success rate and attempts on held-out seeds, with "
