@@ -28,12 +28,12 @@ def _add_env_options(p: argparse.ArgumentParser, *, error_std_default: str = "0.
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from drake_tacto.learning.grasp import TRAIN_ENV_KWARGS, TrainConfig, train
+    from drake_tacto.learning.grasp import TrainConfig, train
 
     cfg = TrainConfig(total_timesteps=args.total_timesteps, n_envs=args.n_envs,
                       n_steps=args.n_steps, seed=args.seed,
-                      checkpoint_every=args.checkpoint_every, learning_rate=args.learning_rate,
-                      env_kwargs={**TRAIN_ENV_KWARGS, **_env_kwargs(args)})
+                      checkpoint_every=args.checkpoint_every, learning_rate=args.learning_rate)
+    cfg.env_kwargs.update(_env_kwargs(args))  # the options override the training defaults
     if args.test:  # a smoke run: two tiny rollouts
         cfg.total_timesteps, cfg.n_steps, cfg.batch_size, cfg.checkpoint_every = 16, 8, 8, 8
     summary = train(cfg, args.out, resume=not args.no_resume)
