@@ -3,7 +3,6 @@
 import base64
 import re
 import shutil
-import subprocess
 
 import msgpack
 import numpy as np
@@ -60,19 +59,34 @@ def test_svg_shows_the_diagram(replay):
         assert name in svg
 
 
+CHROMIUM_ARGS = [  # software WebGL, and no calls home on this closed network
+    "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--no-first-run", "--disable-quic"]
+
+
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium")
 def test_replay_opens_in_a_headless_browser(replay, tmp_path):
+    from matplotlib.image import imread
+    from playwright.sync_api import sync_playwright
+
     out, _ = replay
     png = tmp_path / "shot.png"
-    subprocess.run(
-        ["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
-         "--enable-unsafe-swiftshader", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
-         f"--user-data-dir={tmp_path / 'profile'}", "--window-size=640,480",
-         "--virtual-time-budget=4000", f"--screenshot={png}", (out / "arm.html").as_uri()],
-        check=True, capture_output=True, timeout=120)
-    from matplotlib.image import imread
-
+    errors: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=shutil.which("chromium"),
+                                     args=CHROMIUM_ARGS, timeout=60_000)
+        try:
+            page = browser.new_page(viewport={"width": 640, "height": 480})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto((out / "arm.html").as_uri(), wait_until="load", timeout=60_000)
+            page.wait_for_function("document.querySelector('canvas') !== null",
+                                   timeout=60_000)
+            page.wait_for_timeout(1500)  # let the viewer draw a few animation frames
+            page.screenshot(path=png, timeout=60_000)
+        finally:
+            browser.close()
+    assert errors == []
     image = imread(png)[..., :3]
     assert image.shape[:2] == (480, 640)
     # The wooden table top (diffuse 0.55 0.45 0.35) is drawn: brownish pixels exist.
