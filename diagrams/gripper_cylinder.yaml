@@ -28,13 +28,17 @@ object_model: object
 underactuated_gripper:
   model: gripper
   tension_limit_N: 40.0
+# The operator's hand: a firm grip in yaw, and an arm that holds the object where it is
+# (human arm endpoint stiffness is of the order of 10^3 N/m). At 200 N/m the cylinder sank
+# up to 3 cm through the grasp as its turns slipped, which a person watching it would not let
+# happen, and the fingers' pressures then told its height rather than its yaw.
 operator:
   model: object
   body: body
-  torsion_stiffness_Nm_rad: 2.0
+  torsion_stiffness_Nm_rad: 4.0
   torsion_damping_Nms_rad: 0.005
-  force_stiffness_N_m: 200.0
-  force_damping_Ns_m: 2.0
+  force_stiffness_N_m: 1000.0
+  force_damping_Ns_m: 10.0
 duration_s: 3.0
 profiles:
 - port: gripper.tension_N

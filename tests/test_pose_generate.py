@@ -2,10 +2,16 @@
 
 import numpy as np
 import pytest
+from pydrake.systems.analysis import Simulator
 
 from drake_tacto.learning.pose.align import align_run
 from drake_tacto.learning.pose.dataset import read_run, write_run
-from drake_tacto.learning.pose.generate import GenerateConfig, operator_profile, simulate_run
+from drake_tacto.learning.pose.generate import (
+    GenerateConfig,
+    build_rig,
+    operator_profile,
+    simulate_run,
+)
 from drake_tacto.systems.tactile import TactileConfig, draw_module_params
 
 
@@ -65,3 +71,22 @@ def test_operator_profile_is_seeded_and_bounded():
     assert not np.allclose(ya, [c.value(x)[0, 0] for x in t])
     assert np.all(ya[t < 1.0] == 0.0)
     assert np.abs(ya).max() <= cfg.amplitude_rad + cfg.tremor_rad + 1e-9
+
+
+def test_held_object_keeps_its_height_and_shifts_with_the_hand():
+    """The operator turns the held cylinder about an offset axis and holds its height."""
+    config = GenerateConfig()
+    rng = np.random.default_rng(np.random.SeedSequence([0, 1, 0x5EED]))
+    rig = build_rig(config, "cylinder_65", rng, device_seed=0, duration_s=6.0)
+    simulator = Simulator(rig.builder.Build())
+    simulator.AdvanceTo(rig.duration_s)
+    log = rig.pose_log.FindLog(simulator.get_context())
+    held = log.sample_times() >= config.grasp.settle_s
+    w, x, y, z = log.data()[:4, held]
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    p_WO = log.data()[4:7, held]
+    assert np.ptp(yaw) > 0.15, "the operator turned the object"
+    # A person keeps the object where it was: it does not sink through the grasp as it slips.
+    assert np.ptp(p_WO[2]) < 0.002
+    # Turning about an axis offset from the object's shifts it across the grasp with the yaw.
+    assert abs(np.corrcoef(p_WO[1], yaw)[0, 1]) > 0.8

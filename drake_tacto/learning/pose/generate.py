@@ -22,7 +22,7 @@ biases, hard iron: ``device_seed``) and an operator with a consistent grip habit
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,7 @@ from tqdm import tqdm
 from drake_tacto import DIAGRAMS_DIR
 from drake_tacto.builder import build_scene
 from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, write_run
+from drake_tacto.scene import OperatorConfig as HandConfig
 from drake_tacto.scene import Scenario, load_scenario
 from drake_tacto.systems.controllers import PressureGraspController
 from drake_tacto.systems.logger import SampleLogger
@@ -180,13 +181,16 @@ class Rig:
 
 def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator,
               *, meshcat: object | None = None, duration_s: float | None = None,
-              device_seed: int | None = None) -> Rig:
+              device_seed: int | None = None, hand: HandConfig | None = None) -> Rig:
     """Scene + operator profile + pressure grasp controller + sample and pose logs.
 
     ``device_seed`` fixes the modules' constants (see :class:`GenerateConfig`); ``None``
     keeps ``config.device_seed``, or the scene's own setting when that is ``None`` too.
+    ``hand`` replaces the scene's operator hand (its grip stiffness and damping).
     """
     scenario = _object_scenario(config, object_name)
+    if hand is not None:
+        scenario.operator = replace(hand)  # a copy: the run sets its axis offset
     device = config.device_seed if device_seed is None else device_seed
     if device is not None:
         scenario.tactile.device_seed = int(device)
