@@ -46,12 +46,9 @@ def probe(config: GenerateConfig, object_name: str, seed: int, duration_s: float
                     hand=operator)
     simulator = Simulator(rig.builder.Build())
     simulator.AdvanceTo(rig.duration_s)
-    log = rig.pose_log.FindLog(simulator.get_context())
-    t, x = log.sample_times(), log.data()
-    w, qx, qy, qz = x[:4]
-    yaw = np.arctan2(2 * (w * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+    t, yaw, p_WO = rig.object_track(simulator.get_context())
     counts = [rig.logger.baro_array(m) for m in range(len(rig.scene.scenario.modules))]
-    return {"t_s": t, "yaw_rad": yaw, "p_WO_m": x[4:7], "baro": counts,
+    return {"t_s": t, "yaw_rad": yaw, "p_WO_m": p_WO, "baro": counts,
             "modules": list(rig.scene.scenario.modules)}
 
 

@@ -80,11 +80,9 @@ def test_held_object_keeps_its_height_and_shifts_with_the_hand():
     rig = build_rig(config, "cylinder_65", rng, device_seed=0, duration_s=6.0)
     simulator = Simulator(rig.builder.Build())
     simulator.AdvanceTo(rig.duration_s)
-    log = rig.pose_log.FindLog(simulator.get_context())
-    held = log.sample_times() >= config.grasp.settle_s
-    w, x, y, z = log.data()[:4, held]
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    p_WO = log.data()[4:7, held]
+    t_s, yaw, p_WO = rig.object_track(simulator.get_context())
+    held = t_s >= config.grasp.settle_s
+    yaw, p_WO = yaw[held], p_WO[:, held]
     assert np.ptp(yaw) > 0.15, "the operator turned the object"
     # A person keeps the object where it was: it does not sink through the grasp as it slips.
     assert np.ptp(p_WO[2]) < 0.002

@@ -178,6 +178,13 @@ class Rig:
     sensor_seed: int
     duration_s: float
 
+    def object_track(self, root_context: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The object's logged pose: times [s], yaw about world z [rad], p_WO (3, N) [m]."""
+        log = self.pose_log.FindLog(root_context)
+        w, x, y, z = log.data()[:4]
+        yaw_rad = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        return log.sample_times(), yaw_rad, log.data()[4:7]
+
 
 def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator,
               *, meshcat: object | None = None, duration_s: float | None = None,
