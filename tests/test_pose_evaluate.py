@@ -14,7 +14,9 @@ from sklearn.metrics import (
 
 from drake_tacto.learning.pose.evaluate import (
     EvalConfig,
+    assert_disjoint_rows,
     assert_no_leakage,
+    distillation_windows,
     evaluate_model,
     load_runs,
     read_config,
@@ -39,6 +41,9 @@ TINY = EvalConfig(
     gru_dense=(),
     label_stride=2,
     latency_repeats=1,
+    distill_kind="lstm",
+    distill_recurrent=(4,),
+    distill_dense=(),
 )
 
 
@@ -76,6 +81,39 @@ def test_folds_do_not_leak(runs):
         assert_no_leakage(windows, last.val, last.train)
 
 
+def test_distillation_windows_keep_the_labels_and_stay_before_validation(runs):
+    windows = windows_for(runs, 10, TINY)
+    fold = rolling_folds(windows, 4)[1]
+    train, val = windows.select(fold.train), windows.select(fold.val)
+    teacher, _ = fit_model(ModelSpec("ridge", windows.n_features, 10), train, device="cpu")
+    dense = distillation_windows(windows, fold.train, teacher, stride=3)
+    assert_disjoint_rows(dense, val)
+    assert dense.end_row.max() <= train.end_row.max() < val.start_row.min()
+    # Every training label is kept with the camera's yaw, the rest carry the teacher's.
+    at_label = np.searchsorted(dense.end_row, train.end_row)
+    assert np.array_equal(dense.end_row[at_label], train.end_row)
+    np.testing.assert_array_equal(dense.y[at_label], train.y)
+    others = np.setdiff1d(np.arange(len(dense)), at_label)
+    assert len(others) > len(train)  # label_stride 2 at ~13 rows per label: stride 3 adds more
+    np.testing.assert_allclose(dense.y[others], teacher.predict(dense.gather(others)), atol=1e-9)
+    # Windows stay inside their runs and have a full history.
+    assert np.all(dense.start_row >= windows.run_start[dense.run_id])
+    assert np.all(dense.end_row < windows.run_start[dense.run_id + 1])
+    assert set(np.unique(dense.run_id)) == set(np.unique(train.run_id))
+    with pytest.raises(ValueError, match="stride"):
+        distillation_windows(windows, fold.train, teacher, stride=0)
+    with pytest.raises(AssertionError, match="sample rows shared"):
+        assert_disjoint_rows(distillation_windows(windows, np.arange(fold.val.max() + 1),
+                                                  teacher), val)
+
+
+def test_distillation_needs_a_compared_teacher():
+    with pytest.raises(ValueError, match="teacher 'lstm' is not one of compare_models"):
+        dataclasses.replace(TINY, compare_models=("gru", "ridge"))
+    with pytest.raises(ValueError, match="distill_kind"):
+        dataclasses.replace(TINY, distill_kind="ridge")
+
+
 def test_metrics_equal_sklearn():
     rng = np.random.default_rng(1)
     y = np.pi / 2 + 0.2 * rng.standard_normal(300)
@@ -106,10 +144,17 @@ def test_tiny_training_loss_falls(runs):
 
 def test_window_sweep_outputs(dataset, tmp_path):
     result = run_window_sweep(dataset, tmp_path, "quick", "cpu", 7, config=TINY, progress=False)
-    # lstm at windows 5 and 10 (4 folds x 2 iterations), gru at 10 (x 2), ridge/linear x 1.
-    assert len(result.fits) == 8 + 8 + 8 + 4 + 4
+    # lstm at windows 5 and 10 (4 folds x 2 iterations), gru and the distilled lstm at 10
+    # (x 2), ridge/linear x 1.
+    assert len(result.fits) == 8 + 8 + 8 + 8 + 4 + 4
     assert [r["window"] for r in result.window_rows] == [5, 10]
-    assert [r["model"] for r in result.comparison_rows] == ["lstm", "gru", "ridge", "linear"]
+    assert [r["model"] for r in result.comparison_rows] == [
+        "lstm", "gru", "lstm_distilled", "ridge", "linear"
+    ]
+    student = [f for f in result.fits if f.kind == "lstm_distilled"]
+    plain = {(f.fold, f.iteration): f for f in result.fits if f.kind == "gru"}
+    assert all(f.n_train > plain[f.fold, f.iteration].n_train for f in student)
+    assert load_model(tmp_path / "models" / "lstm_distilled_w10.safetensors").spec.recurrent == (4,)
     for name in [
         "config.json", "alignment.csv", "cv_results.csv", "loss_history.csv",
         "window_sweep.md", "window_sweep.csv", "model_comparison.md", "model_comparison.csv",
@@ -121,7 +166,9 @@ def test_window_sweep_outputs(dataset, tmp_path):
     md = (tmp_path / "window_sweep.md").read_text()
     assert "| Window | MAE | MSE | R² | EXP |" in md and " ± " in md
     assert "## LSTM: LSTM 8-4, dense 4" in md
-    assert "| GRU (compact) | GRU 4 |" in (tmp_path / "model_comparison.md").read_text()
+    comparison = (tmp_path / "model_comparison.md").read_text()
+    assert "| GRU (compact) | GRU 4 |" in comparison
+    assert "| LSTM (compact), distilled | LSTM 4, distilled from the LSTM |" in comparison
     with (tmp_path / "cv_results.csv").open() as f:
         rows = list(csv.DictReader(f))
     seeds = {int(r["seed"]) for r in rows if r["model"] == "lstm"}
@@ -146,6 +193,28 @@ def test_train_then_evaluate(dataset, tmp_path):
     assert result.n_labels > 0 and len(result.per_run) == 4
     for name in ("metrics.json", "predictions.csv", "predictions.png"):
         assert (tmp_path / "eval" / name).is_file()
+
+
+def test_train_a_distilled_model_from_a_saved_teacher(dataset, tmp_path):
+    kw = {"window": 10, "config": TINY, "device": "cpu", "progress": False}
+    teacher = train_model(dataset, tmp_path / "teacher.safetensors", kind="lstm", **kw)
+    student = train_model(dataset, tmp_path / "student.safetensors", kind="lstm_distilled",
+                          teacher_path=teacher.model_path, **kw)
+    assert student.n_train > 2 * teacher.n_train and student.n_val == teacher.n_val
+    model = load_model(student.model_path)
+    assert model.spec.kind == "lstm" and model.spec.recurrent == TINY.distill_recurrent
+    with pytest.raises(ValueError, match="teacher model is needed"):
+        train_model(dataset, tmp_path / "s.safetensors", kind="lstm_distilled", **kw)
+    with pytest.raises(ValueError, match="teacher model is needed"):
+        train_model(dataset, tmp_path / "s.safetensors", kind="gru",
+                    teacher_path=teacher.model_path, **kw)
+    with pytest.raises(ValueError, match="not this configuration's distilled model"):
+        train_model(dataset, tmp_path / "s.safetensors", kind="gru_distilled",
+                    teacher_path=teacher.model_path, **kw)
+    with pytest.raises(ValueError, match="teacher .* reads 10 rows"):
+        train_model(dataset, tmp_path / "s.safetensors", kind="lstm_distilled",
+                    teacher_path=teacher.model_path, **{**kw, "window": 8})
+    assert not (tmp_path / "s.safetensors").exists()
 
 
 def test_profiles():

@@ -24,7 +24,8 @@ def _train(args: argparse.Namespace) -> int:
     from drake_tacto.learning.pose.evaluate import train_model
 
     report = train_model(args.dataset, args.out, kind=args.model, window=args.window,
-                         profile=args.profile, device=args.device, seed=args.seed)
+                         profile=args.profile, device=args.device, seed=args.seed,
+                         teacher_path=args.teacher)
     m = report.metrics
     print(f"wrote {report.model_path}: validation MAE {m['mae']:.4f} rad, "
           f"R² {m['r2']:.3f} ({report.n_train} training, {report.n_val} validation windows)")
@@ -101,8 +102,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--device", default="auto", help="cpu, cuda or auto")
         p.add_argument("--seed", type=int, default=0)
         if name == "train":
-            p.add_argument("--model", choices=["lstm", "gru", "ridge", "linear"],
-                           default="lstm")
+            p.add_argument("--model", default="lstm",
+                           choices=["lstm", "gru", "ridge", "linear", "lstm_distilled"],
+                           help="lstm_distilled: the profile's compact LSTM (cpu, full), "
+                                "trained on the labels of --teacher")
+            p.add_argument("--teacher", type=Path, default=None,
+                           help="a saved model (same dataset and window) that labels the "
+                                "distilled model's windows")
             p.add_argument("--window", type=int, default=40)
             p.add_argument("--out", type=Path, default=Path("runs/pose/model.safetensors"))
         else:

@@ -46,6 +46,7 @@ from drake_tacto.learning.pose.align import AlignedRun, AlignmentConfig, align_f
 from drake_tacto.learning.pose.dataset import list_runs
 from drake_tacto.learning.pose.models import (
     LINEAR_KINDS,
+    RECURRENT_KINDS,
     ModelSpec,
     TrainConfig,
     TrainHistory,
@@ -80,6 +81,13 @@ class EvalConfig:
         run_order: ``"name"`` (file name) or ``"meta"`` (meta run_index, object name, file).
         alignment: alignment settings.
         latency_repeats: timeit repeats for the latency column (0: skip timing).
+        distill_kind: kind of a compact model trained at ``compare_window`` on the labels
+            of the ``teacher``'s model of the same fold and iteration, reported as
+            ``{kind}_distilled`` (None: none; the thesis has none). See
+            :func:`distillation_windows`.
+        distill_recurrent, distill_dense: its sizes.
+        teacher: the compared kind whose fold models label its windows.
+        distill_stride: rows between the ends of its training windows.
     """
 
     windows: tuple[int, ...] = tuple(range(5, 61, 5))
@@ -99,9 +107,44 @@ class EvalConfig:
     run_order: str = "name"
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     latency_repeats: int = 5
+    distill_kind: str | None = None
+    distill_recurrent: tuple[int, ...] = (32, 16)
+    distill_dense: tuple[int, ...] = (16, 8, 4)
+    teacher: str = "lstm"
+    distill_stride: int = 2
+
+    def __post_init__(self) -> None:
+        if self.distill_kind is None:
+            return
+        if self.distill_kind not in RECURRENT_KINDS:
+            raise ValueError(
+                f"distill_kind must be one of {RECURRENT_KINDS} or None, got {self.distill_kind!r}"
+            )
+        if self.teacher not in self.compare_models:
+            raise ValueError(
+                f"teacher {self.teacher!r} is not one of compare_models {self.compare_models}"
+            )
+        if self.distill_stride < 1:
+            raise ValueError(f"distill_stride must be a positive row count, got {self.distill_stride}")
+
+    @property
+    def distilled_name(self) -> str | None:
+        """Model name of the distilled compact model, ``"{distill_kind}_distilled"``."""
+        return None if self.distill_kind is None else f"{self.distill_kind}_distilled"
+
+    @property
+    def compared_names(self) -> tuple[str, ...]:
+        """The models of the comparison table: ``compare_models`` and the distilled one."""
+        return self.compare_models + ((self.distilled_name,) if self.distilled_name else ())
 
     def spec(self, kind: str, n_features: int, window: int) -> ModelSpec:
-        """The architecture of ``kind`` under this configuration."""
+        """The architecture of ``kind`` (or of the distilled model's name) under this
+        configuration."""
+        if kind == self.distilled_name:
+            assert self.distill_kind is not None
+            return ModelSpec(
+                self.distill_kind, n_features, window, self.distill_recurrent, self.distill_dense
+            )
         sizes = {
             "lstm": (self.lstm_recurrent, self.lstm_dense),
             "gru": (self.gru_recurrent, self.gru_dense),
@@ -134,14 +177,17 @@ class EvalConfig:
 
 
 PROFILES: dict[str, EvalConfig] = {
-    "full": EvalConfig(),
-    # What one CPU core does in about an hour on the full dataset: the compact GRU (32)
+    # The thesis protocol, plus the compact LSTM (32/16) distilled from the thesis LSTM.
+    "full": EvalConfig(distill_kind="lstm"),
+    # What one CPU core does in about two hours on the full dataset: the compact GRU (32)
     # swept over the thesis' windows (5..60 step 5), and at window 40 a reduced LSTM
     # (128/64, the thesis' layer pattern, 18x the GRU's parameters) beside ridge and
-    # linear regression.
+    # linear regression, and the compact LSTM (32/16, 10.6x fewer parameters than the
+    # reduced LSTM) distilled from it.
     "cpu": EvalConfig(
         windows=tuple(range(5, 61, 5)),
         iterations=2,
+        distill_kind="lstm",
         sweep_models=("gru",),
         train=TrainConfig(epochs=40, learning_rate=1e-3),
         lstm_recurrent=(128, 64),
@@ -217,6 +263,56 @@ def assert_no_leakage(windows: WindowSet, train: np.ndarray, val: np.ndarray) ->
         raise AssertionError(f"{len(shared)} sample rows shared by training and validation")
 
 
+def assert_disjoint_rows(train: WindowSet, val: WindowSet) -> None:
+    """Raise AssertionError if any sample row is read by a window of both sets (which
+    must share their sample matrix)."""
+    if train.samples is not val.samples:
+        raise ValueError("the window sets do not share one sample matrix")
+    shared = np.intersect1d(train.covered_rows(), val.covered_rows())
+    if len(shared):
+        raise AssertionError(f"{len(shared)} sample rows shared by training and validation")
+
+
+def distillation_windows(
+    windows: WindowSet, train: np.ndarray, teacher: YawModel, stride: int = 2
+) -> WindowSet:
+    """Training windows for a compact model that learns from a teacher (distillation).
+
+    In each run of the training windows ``train``, one window ends at every ``stride``-th
+    row from the first row with a full history up to the run's last training label, and at
+    every training label. Windows at a label keep the camera's yaw; the others get the
+    teacher's prediction [rad]. No window reads past a training label's row, so the set
+    reads no row that the training windows do not precede (no leakage into validation).
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be a positive row count, got {stride}")
+    labelled = windows.select(train)
+    ends = [labelled.end_row]
+    for run in np.unique(labelled.run_id):
+        first = windows.run_start[run] + windows.window - 1
+        last = labelled.end_row[labelled.run_id == run].max()
+        ends.append(np.arange(first, last + 1, stride))
+    end_row = np.unique(np.concatenate(ends))
+    run_id = np.searchsorted(windows.run_start, end_row, side="right") - 1
+    dense = dataclasses.replace(
+        labelled,
+        end_row=end_row,
+        y=np.zeros(len(end_row)),
+        run_id=run_id,
+        label_t_s=np.full(len(end_row), np.nan),
+    )
+    batch = 8192
+    y = np.concatenate(
+        [teacher.predict(dense.gather(np.arange(i, min(i + batch, len(dense)))))
+         for i in range(0, len(dense), batch)]
+    )  # fmt: skip
+    at_label = np.searchsorted(end_row, labelled.end_row)
+    y[at_label] = labelled.y
+    t_s = dense.label_t_s.copy()
+    t_s[at_label] = labelled.label_t_s
+    return dataclasses.replace(dense, y=y, label_t_s=t_s)
+
+
 def rolling_folds(windows: WindowSet, n_splits: int = 4) -> list[Fold]:
     """TimeSeriesSplit folds over the time-ordered windows, purged of shared rows."""
     if len(windows) <= n_splits:
@@ -253,7 +349,8 @@ def regression_metrics(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, floa
 
 @dataclass
 class FitResult:
-    """One trained model of the cross-validation and its validation scores."""
+    """One trained model of the cross-validation and its validation scores; ``kind`` is
+    the model's name (its kind, or ``{kind}_distilled``)."""
 
     kind: str
     window: int
@@ -271,12 +368,14 @@ class FitResult:
 
 @dataclass
 class CVResult:
-    """All fits of one (kind, window); ``final_model`` is the model of ``final_fit``, the
-    last fold's iteration 0 (trained on the most data)."""
+    """All fits of one (model, window); ``final_model`` is the model of ``final_fit``, the
+    last fold's iteration 0 (trained on the most data). ``models`` holds every fit's model
+    by (fold, iteration) when :func:`cross_validate` was asked to keep them."""
 
     fits: list[FitResult]
     final_model: YawModel
     final_fit: FitResult
+    models: dict[tuple[int, int], YawModel] = field(default_factory=dict)
 
 
 def cross_validate(
@@ -287,21 +386,36 @@ def cross_validate(
     device: str = "auto",
     seed: int = 0,
     progress: bool = True,
+    teachers: dict[tuple[int, int], YawModel] | None = None,
+    name: str | None = None,
+    keep_models: bool = False,
 ) -> CVResult:
-    """Train and score ``spec`` on every rolling fold, ``config.iterations`` times each."""
+    """Train and score ``spec`` on every rolling fold, ``config.iterations`` times each.
+
+    With ``teachers`` (the (fold, iteration) models of another cross-validation), each fit
+    trains on :func:`distillation_windows` labelled by its teacher. ``name`` names the
+    fits (default: the kind); ``keep_models`` keeps every fit's model in the result.
+    """
+    name = name or spec.kind
     folds = rolling_folds(windows, config.n_splits)
     iterations = 1 if spec.kind in LINEAR_KINDS else config.iterations
     fits: list[FitResult] = []
+    models: dict[tuple[int, int], YawModel] = {}
     final, final_fit = None, None
     bar = tqdm(
         total=len(folds) * iterations,
-        desc=f"{spec.kind} w={spec.window} folds",
+        desc=f"{name} w={spec.window} folds",
         disable=not progress,
     )
     for fold in folds:
         train, val = windows.select(fold.train), windows.select(fold.val)
         for it in range(iterations):
             fit_seed = seed + 1000 * fold.index + it
+            if teachers is not None:
+                train = distillation_windows(
+                    windows, fold.train, teachers[fold.index, it], config.distill_stride
+                )
+                assert_disjoint_rows(train, val)
             model, history = fit_model(
                 spec,
                 train,
@@ -313,13 +427,13 @@ def cross_validate(
             )
             y_pred = model.predict(val.gather())
             fit = FitResult(
-                kind=spec.kind,
+                kind=name,
                 window=spec.window,
                 fold=fold.index,
                 iteration=it,
                 seed=fit_seed,
                 metrics=regression_metrics(val.y, y_pred),
-                n_train=len(fold.train),
+                n_train=len(train),
                 n_val=len(fold.val),
                 n_purged=fold.n_purged,
                 history=history,
@@ -327,13 +441,15 @@ def cross_validate(
                 y_pred=y_pred,
             )
             fits.append(fit)
+            if keep_models:
+                models[fold.index, it] = model
             if fold is folds[-1] and it == 0:
                 final, final_fit = model, fit
             bar.set_postfix(mae=f"{fits[-1].metrics['mae']:.4f}")
             bar.update()
     bar.close()
     assert final is not None and final_fit is not None
-    return CVResult(fits, final, final_fit)
+    return CVResult(fits, final, final_fit, models)
 
 
 # --------------------------------------------------------------------------- sweep
@@ -384,7 +500,7 @@ def _write_summaries(
         f for f in fits if f.kind in config.sweep_models and f.window in config.windows
     )
     comparison_rows = report.summarize(
-        f for f in fits if f.window == config.compare_window and f.kind in config.compare_models
+        f for f in fits if f.window == config.compare_window and f.kind in config.compared_names
     )
     for row in comparison_rows:
         row |= {"architecture": architectures[row["model"]], **details[row["model"]]}
@@ -427,20 +543,28 @@ def run_window_sweep(
 
     plan: dict[int, list[str]] = {w: list(config.sweep_models) for w in config.windows}
     compare = plan.setdefault(config.compare_window, [])
-    compare += [k for k in config.compare_models if k not in compare]
+    compare += [k for k in config.compared_names if k not in compare]
     fits: list[FitResult] = []
     architectures: dict[str, str] = {}
-    details: dict[str, dict[str, Any]] = {}  # cost figures per compared kind
+    details: dict[str, dict[str, Any]] = {}  # cost figures per compared model
+    teachers: dict[tuple[int, int], YawModel] = {}
     for window in sorted(plan):
         windows = windows_for(runs, window, config)
         for kind in plan[window]:
             spec = config.spec(kind, windows.n_features, window)
-            architectures[kind] = describe(spec)
-            result = cross_validate(
-                windows, spec, config, device=device, seed=seed, progress=progress
+            at_compare = window == config.compare_window
+            distilled = at_compare and kind == config.distilled_name
+            architectures[kind] = describe(spec) + (
+                f", distilled from the {config.teacher.upper()}" if distilled else ""
             )
+            result = cross_validate(
+                windows, spec, config, device=device, seed=seed, progress=progress,
+                teachers=teachers if distilled else None, name=kind,
+                keep_models=at_compare and kind == config.teacher and bool(config.distill_kind),
+            )  # fmt: skip
+            teachers = result.models or teachers
             fits += result.fits
-            if window == config.compare_window and kind in config.compare_models:
+            if at_compare and kind in config.compared_names:
                 cost = model_cost(result.final_model, latency_repeats=config.latency_repeats)
                 details[kind] = {
                     "n_params": cost.n_params,
@@ -491,17 +615,43 @@ def train_model(
     seed: int = 0,
     config: EvalConfig | None = None,
     progress: bool = True,
+    teacher_path: str | os.PathLike[str] | None = None,
 ) -> TrainReport:
     """Train one model on every block but the last of the rolling split, select its best
     epoch on the last block, and save it to ``model_path`` (``.safetensors`` + ``.json``).
 
     Sizes and optimiser settings come from ``config`` (default: the named ``profile``).
+    ``kind`` may be the configuration's distilled name (``"lstm_distilled"``): that
+    compact model then trains on :func:`distillation_windows` labelled by the saved
+    ``teacher_path`` model, which should have been trained the same way (``pose train``
+    on the same dataset and window).
     """
     config, profile, device = _resolve(config, profile, device)
+    if kind.endswith("_distilled") and kind != config.distilled_name:
+        raise ValueError(
+            f"model {kind!r} is not this configuration's distilled model "
+            f"({config.distilled_name}); the cpu and full profiles distil an LSTM"
+        )
+    if (kind == config.distilled_name) != (teacher_path is not None):
+        raise ValueError(
+            f"model {kind!r}: a teacher model is needed for the distilled model "
+            f"{config.distilled_name!r}, and for no other"
+        )
     runs = load_runs(dataset_dir, config)
     windows = windows_for(runs, window, config)
     fold = rolling_folds(windows, config.n_splits)[-1]
     train, val = windows.select(fold.train), windows.select(fold.val)
+    if teacher_path is not None:
+        teacher = load_model(teacher_path)
+        if (teacher.spec.window, teacher.spec.n_features) != (window, windows.n_features) or (
+            teacher.feature_names and teacher.feature_names != windows.feature_names
+        ):
+            raise ValueError(
+                f"teacher {teacher_path} reads {teacher.spec.window} rows of "
+                f"{teacher.feature_names or teacher.spec.n_features}; the dataset's windows are "
+                f"{window} rows of {windows.feature_names}"
+            )
+        train = distillation_windows(windows, fold.train, teacher, config.distill_stride)
     spec = config.spec(kind, windows.n_features, window)
     model, history = fit_model(
         spec, train, val, config=config.train, device=device, seed=seed, progress=progress
@@ -510,6 +660,7 @@ def train_model(
     extra = _provenance(
         Path(dataset_dir), runs, profile=profile, device=device, seed=seed, metrics=metrics,
         best_epoch=history.best_epoch, config=config.to_dict(),
+        teacher=None if teacher_path is None else str(teacher_path),
     )  # fmt: skip
     path = save_model(model_path, model.to("cpu"), extra=extra)
     return TrainReport(path, metrics, history, len(train), len(val))

@@ -20,7 +20,6 @@ from matplotlib.figure import Figure
 
 from drake_tacto.io import atomic_write, write_atomically
 from drake_tacto.learning.pose.align import AlignedRun
-from drake_tacto.learning.pose.models import MODEL_KINDS
 from drake_tacto.learning.pose.windows import WindowSet
 
 if TYPE_CHECKING:
@@ -31,9 +30,13 @@ HIGHER_IS_BETTER = {"mae": False, "mse": False, "r2": True, "ev": True}
 MODEL_NAMES = {
     "lstm": "LSTM",
     "gru": "GRU (compact)",
+    "lstm_distilled": "LSTM (compact), distilled",
+    "gru_distilled": "GRU (compact), distilled",
     "ridge": "Ridge regressor",
     "linear": "Linear regressor",
 }
+"""Display name of each model name of the cross-validation (a kind, or ``{kind}_distilled``
+for a compact model trained on the teacher's labels), in table order."""
 
 
 def write_json(path: Path, data: dict[str, Any]) -> Path:
@@ -56,7 +59,7 @@ def summarize(fits: Iterable[FitResult]) -> list[dict[str, Any]]:
         groups[(fit.kind, fit.window)].append(fit)
     rows = []
     for (kind, window), group in sorted(
-        groups.items(), key=lambda kv: (MODEL_KINDS.index(kv[0][0]), kv[0][1])
+        groups.items(), key=lambda kv: (list(MODEL_NAMES).index(kv[0][0]), kv[0][1])
     ):
         row: dict[str, Any] = {"model": kind, "window": window, "n_fits": len(group)}
         for metric in METRIC_LABELS:
