@@ -225,3 +225,15 @@ def test_profiles():
     assert EvalConfig.from_dict(full.to_dict()) == full
     with pytest.raises(ValueError, match="unknown profile"):
         EvalConfig.profile("medium")
+
+
+def test_cli_refuses_a_distilled_model_without_its_profile(dataset, tmp_path, capsys):
+    from drake_tacto.cli import main
+
+    out = tmp_path / "student.safetensors"
+    args = ["pose", "train", str(dataset), "--model", "lstm_distilled", "--out", str(out)]
+    assert main([*args, "--profile", "quick"]) == 2
+    assert "not this configuration's distilled model" in capsys.readouterr().err
+    assert main([*args, "--profile", "cpu"]) == 2  # no --teacher
+    assert "teacher model is needed" in capsys.readouterr().err
+    assert not out.exists()
