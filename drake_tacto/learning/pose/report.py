@@ -200,7 +200,10 @@ def plot_metrics_vs_window(path: Path, rows: Sequence[dict[str, Any]]) -> Path:
             ax.plot(w[best], mean[best], "*", ms=14, color=line[0].get_color())
         ax.set(xlabel="window [samples]", ylabel=label)
         ax.grid(alpha=0.3)
-    axes[0].legend()
+    if rows:
+        axes[0].legend()
+    else:
+        axes[0].set_title("no window sweep in this configuration")
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
     return path
 
