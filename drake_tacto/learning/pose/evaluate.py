@@ -9,13 +9,15 @@ purged, and :func:`assert_no_leakage` checks every fold. The standardizer is fit
 training rows of each fold. Each fold is trained ``iterations`` times with seeds
 ``seed + 1000 * fold + iteration`` (deterministic ridge/linear models are fitted once per
 fold). Scores are scikit-learn's MAE [rad], MSE [rad²], R² and explained variance,
-reported as mean ± std (population std, ddof=0) over folds x iterations.
+reported as mean ± std (population std, ddof=0) over folds x iterations. With
+``distill_kind``, a compact model also trains on each fit's :func:`distillation_windows`,
+labelled by the teacher LSTM of the same fold and iteration (reported as ``{kind}_distilled``).
 
 Outputs of :func:`run_window_sweep` in ``out_dir``: ``config.json``, ``alignment.csv``,
 ``cv_results.csv`` (one row per fit), ``loss_history.csv``, ``window_sweep.{md,csv}``,
 ``model_comparison.{md,csv}``, ``metrics_vs_window.png``, ``loss_curves.png``,
-``predictions_w{W}.png``, and ``models/{kind}_w{W}.safetensors`` (+ ``.json``): the
-last fold's first-iteration model of each compared kind.
+``predictions_w{W}.png``, and ``models/{name}_w{W}.safetensors`` (+ ``.json``): the
+last fold's first-iteration model of each compared model.
 """
 
 from __future__ import annotations
