@@ -260,9 +260,7 @@ def assert_no_leakage(windows: WindowSet, train: np.ndarray, val: np.ndarray) ->
     and no sample row is read by both."""
     if len(train) and len(val) and train.max() >= val.min():
         raise AssertionError(f"training window {train.max()} is not before validation {val.min()}")
-    shared = np.intersect1d(windows.covered_rows(train), windows.covered_rows(val))
-    if len(shared):
-        raise AssertionError(f"{len(shared)} sample rows shared by training and validation")
+    assert_disjoint_rows(windows.select(train), windows.select(val))
 
 
 def assert_disjoint_rows(train: WindowSet, val: WindowSet) -> None:
