@@ -308,9 +308,8 @@ def distillation_windows(
     )  # fmt: skip
     at_label = np.searchsorted(end_row, labelled.end_row)
     y[at_label] = labelled.y
-    t_s = dense.label_t_s.copy()
-    t_s[at_label] = labelled.label_t_s
-    return dataclasses.replace(dense, y=y, label_t_s=t_s)
+    dense.label_t_s[at_label] = labelled.label_t_s  # the others stay NaN: no camera frame
+    return dataclasses.replace(dense, y=y)
 
 
 def rolling_folds(windows: WindowSet, n_splits: int = 4) -> list[Fold]:
@@ -562,7 +561,8 @@ def run_window_sweep(
                 teachers=teachers if distilled else None, name=kind,
                 keep_models=at_compare and kind == config.teacher and bool(config.distill_kind),
             )  # fmt: skip
-            teachers = result.models or teachers
+            if result.models:
+                teachers = result.models
             fits += result.fits
             if at_compare and kind in config.compared_names:
                 cost = model_cost(result.final_model, latency_repeats=config.latency_repeats)
