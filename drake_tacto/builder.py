@@ -22,6 +22,7 @@ out ``q_WC``               4·n     Madgwick orientation of every chip (w, x, y,
 out ``delta_q``            4·n     orientation change over the last filter period
 out ``<m>.q_WC``           4       module m's Madgwick orientation
 out ``plant.state``        —       full plant state
+out ``contact_results``    —       the plant's ContactResults (abstract)
 =========================  ======  ===============================================
 """
 
@@ -164,6 +165,7 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
                              f"{scenario.operator.body!r} in {scenario.operator.model!r}")
         hand = add_operator_hand(plant, target, scenario.operator)
     plant.Finalize()
+    _check_parts(plant, modules, obj, scenario.object_model, source)
     if arm is not None:
         q = plant.GetDefaultPositions(arm)
         q[:4] = scenario.arm.home_q_rad
@@ -207,6 +209,27 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
     diagram.set_name(scenario.name)
     return Scene(scenario, diagram, plant, scene_graph, modules, bank, filters, meshcat,
                  instances)
+
+
+def _check_parts(plant: MultibodyPlant, modules: list[TactileModuleHandles],
+                 obj: ModelInstanceIndex | None, obj_name: str, source: str) -> None:
+    """Modules must be tactile modules; the object must be one free body."""
+    for mod in modules:
+        if not (plant.HasBodyNamed(mod.skin_body_name, mod.instance)
+                and plant.HasBodyNamed("mount", mod.instance)
+                and plant.HasFrameNamed("skin_rest", mod.instance)
+                and plant.HasFrameNamed(mod.chip_frame_name, mod.instance)):
+            raise SceneError(f"{source}: key 'modules': {mod.name!r} is not a tactile module "
+                             f"(models/sdf/tactile_module.sdf: bodies mount and "
+                             f"{mod.skin_body_name}, frames skin_rest and "
+                             f"{mod.chip_frame_name})")
+    if obj is not None:
+        free = [b for b in plant.GetFloatingBaseBodies()
+                if plant.get_body(b).model_instance() == obj]
+        if len(free) != 1 or plant.num_positions(obj) != 7:
+            raise SceneError(f"{source}: key 'object_model': {obj_name!r} must be a single "
+                             f"free body (it has {len(free)} free bodies and "
+                             f"{plant.num_positions(obj)} positions)")
 
 
 def _add_filters(builder: DiagramBuilder, scenario: Scenario, bank: TactileSensorBank,

@@ -9,7 +9,9 @@ Loading is strict (pydrake's ``yaml_load_typed``): an unknown key, a missing req
 or a wrong type is an error that names the file and the key.
 """
 
+import copy
 import dataclasses
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +20,7 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.parsing import ModelDirective
 
-from drake_tacto.systems.tactile import TactileConfig
+from drake_tacto.systems.tactile import MAX_SEED, TactileConfig
 
 
 @dataclass
@@ -150,7 +152,18 @@ def load_scenario(path: "str | Path") -> Scenario:
 
 
 class _AnyTagLoader(yaml.SafeLoader):
-    """SafeLoader that reads Drake's tags (``!Rpy``, ...) as plain mappings, for checking."""
+    """SafeLoader that reads Drake's tags (``!Rpy``, ...) as plain mappings, for checking,
+    and rejects a key given twice in one mapping (plain YAML keeps the last silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: set[object] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} is given twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 _AnyTagLoader.add_multi_constructor(
@@ -178,7 +191,7 @@ def _check_schema(raw: object, schema: type, key: str, path: Path) -> None:
 
 def _check_value(value: object, hint: object, key: str, path: Path) -> None:
     origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is typing.Union:
+    if origin is typing.Union or origin is types.UnionType:
         if value is None:
             return
         hint = next(a for a in args if a is not type(None))
@@ -219,14 +232,24 @@ def _validate(s: Scenario, path: Path) -> None:
     if s.contact_model not in _CONTACT_MODELS:
         raise SceneError(f"{path}: key 'contact_model' must be one of "
                          f"{sorted(_CONTACT_MODELS)}, got {s.contact_model!r}")
+    ports: set[str] = set()
     for i, p in enumerate(s.profiles):
         if not p.port:
             raise SceneError(f"{path}: profiles[{i}]: key 'port' is required")
+        if p.port in ports:
+            raise SceneError(f"{path}: profiles[{i}]: port {p.port!r} has two profiles")
+        ports.add(p.port)
         if len(p.t_s) != len(p.values) or not p.t_s:
             raise SceneError(f"{path}: profiles[{i}] ({p.port}): t_s and values need the "
                              f"same, non-zero length")
         if any(b <= a for a, b in zip(p.t_s, p.t_s[1:], strict=False)):
             raise SceneError(f"{path}: profiles[{i}] ({p.port}): t_s must increase")
+        if len({len(v) for v in p.values}) != 1:
+            raise SceneError(f"{path}: profiles[{i}] ({p.port}): key 'values': every row "
+                             f"needs the same length, got {[len(v) for v in p.values]}")
+    for key, ok, want in _value_rules(s):
+        if not ok:
+            raise SceneError(f"{path}: key '{key}' {want}, got {_lookup(s, key)!r}")
     added = {d.add_model.name for d in s.directives if d.add_model}
     for key, names in (("modules", s.modules),
                        ("object_model", [s.object_model] if s.object_model else []),
@@ -242,6 +265,69 @@ def _validate(s: Scenario, path: Path) -> None:
 _CONTACT_MODELS = {"point", "hydroelastic", "hydroelastic_with_fallback"}
 
 
+def _lookup(s: Scenario, key: str) -> object:
+    value: object = s
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
+    """(key, holds, what it must be) for every value the schema's types cannot express."""
+    baro, marg, t = s.tactile.barometer, s.tactile.marg, s.tactile
+    rules = [
+        ("duration_s", s.duration_s > 0, "must be positive"),
+        ("madgwick.gain", s.madgwick.gain >= 0, "must not be negative"),
+        ("madgwick.start_time_s", s.madgwick.start_time_s >= 0, "must not be negative"),
+        ("tactile.update_period_s", t.update_period_s > 0, "must be positive"),
+        ("tactile.device_seed", t.device_seed is None or 0 <= t.device_seed <= MAX_SEED,
+         f"must be in 0 … {MAX_SEED}"),
+        ("tactile.barometer.rate_hz", baro.rate_hz > 0, "must be positive"),
+        ("tactile.barometer.time_constant_s", baro.time_constant_s > 0, "must be positive"),
+        ("tactile.barometer.sensitivity_kPa_per_N", baro.sensitivity_kPa_per_N > 0,
+         "must be positive"),
+        ("tactile.barometer.range_kPa",
+         len(baro.range_kPa) == 2 and baro.range_kPa[0] < baro.range_kPa[1],
+         "must be [low, high] with low < high"),
+        ("tactile.barometer.bits", 1 <= baro.bits <= 24, "must be in 1 … 24"),
+        ("tactile.marg.rate_hz", marg.rate_hz > 0, "must be positive"),
+        ("tactile.marg.acc_range_g", marg.acc_range_g > 0, "must be positive"),
+        ("tactile.marg.gyro_range_dps", marg.gyro_range_dps > 0, "must be positive"),
+        ("tactile.marg.mag_range_gauss", marg.mag_range_gauss > 0, "must be positive"),
+        ("tactile.marg.earth_field_W_gauss", len(marg.earth_field_W_gauss) == 3,
+         "must have 3 entries (x north, y west, z up)"),
+    ]
+    for sensor, cfg in (("barometer", baro), ("marg", marg)):
+        rules.append((f"tactile.{sensor}.jitter_s", 0 <= cfg.jitter_s < 0.25 / cfg.rate_hz
+                      if cfg.rate_hz > 0 else True, "must be in [0, a quarter sample period)"))
+        for f in dataclasses.fields(cfg):
+            if f.name.endswith(("noise_kPa", "spread_kPa", "rate_spread", "_noise_m_s2",
+                                "_bias_m_s2", "_noise_rad_s", "_bias_rad_s", "_noise_gauss",
+                                "hard_iron_gauss")):
+                rules.append((f"tactile.{sensor}.{f.name}", getattr(cfg, f.name) >= 0,
+                              "must not be negative"))
+    if s.arm:
+        rules += [
+            ("arm.home_q_rad", len(s.arm.home_q_rad) == 4, "must have 4 entries (j1 … j4)"),
+            ("arm.jaw_force_limit_N", s.arm.jaw_force_limit_N > 0, "must be positive"),
+            ("arm.home_gripper_m", -0.010 <= s.arm.home_gripper_m <= 0.019,
+             "must be within the jaw travel −0.010 … 0.019 m"),
+        ]
+    if s.underactuated_gripper:
+        g = s.underactuated_gripper
+        rules += [(f"underactuated_gripper.{n}", getattr(g, n) > 0, "must be positive")
+                  for n in ("r_proximal_m", "r_distal_m", "tension_limit_N")]
+    if s.operator:
+        o = s.operator
+        rules += [(f"operator.{n}", getattr(o, n) >= 0, "must not be negative")
+                  for n in ("torsion_stiffness_Nm_rad", "torsion_damping_Nms_rad",
+                            "force_stiffness_N_m", "force_damping_Ns_m")]
+        rules.append(("operator.axis_offset_m", len(o.axis_offset_m) == 2,
+                      "must have 2 entries (x, y)"))
+    return rules
+
+
 def replace(scenario: Scenario, **changes: object) -> Scenario:
-    """A copy of ``scenario`` with fields replaced (the original is left untouched)."""
-    return dataclasses.replace(scenario, **changes)
+    """A deep copy of ``scenario`` with fields replaced (the original and its nested
+    configs are left untouched)."""
+    return dataclasses.replace(copy.deepcopy(scenario), **changes)

@@ -68,6 +68,10 @@ directives:
 - add_weld: {parent: world, child: module::mount}
 modules: [module]
 """
+GOOD_TABLE = GOOD.replace("modules:", """\
+- add_model: {name: table, file: package://drake_tacto/sdf/table.sdf}
+- add_weld: {parent: world, child: table::top}
+modules:""")
 
 
 def test_good_minimal_scene_loads(tmp_path):
@@ -87,6 +91,30 @@ def test_good_minimal_scene_loads(tmp_path):
     (GOOD + "contact_model: soft\n", ["scene.yaml", "contact_model", "soft"]),
     (GOOD + "profiles: [{port: arm.q_cmd, t_s: [1, 0], values: [[0], [1]]}]\n",
      ["scene.yaml", "profiles", "t_s"]),
+    # Optional sections are checked as strictly as the required ones.
+    (GOOD + "arm: {model: module, jaw_force_limt_N: 5}\n", ["scene.yaml", "arm.jaw_force_limt_N"]),
+    (GOOD + "arm: {model: module, jaw_force_limit_N: strong}\n",
+     ["scene.yaml", "arm.jaw_force_limit_N", "number"]),
+    (GOOD + "operator: {torsion_dampng: 1}\n", ["scene.yaml", "operator.torsion_dampng"]),
+    (GOOD + "tactile: {device_seed: abc}\n", ["scene.yaml", "tactile.device_seed", "integer"]),
+    # Values the types cannot express.
+    (GOOD + "arm: {model: module, home_q_rad: [0, 0, 0]}\n", ["scene.yaml", "arm.home_q_rad", "4"]),
+    (GOOD + "tactile: {barometer: {range_kPa: [50.0]}}\n", ["scene.yaml", "range_kPa"]),
+    (GOOD + "tactile: {barometer: {range_kPa: [115, 50]}}\n", ["scene.yaml", "range_kPa"]),
+    (GOOD + "tactile: {barometer: {time_constant_s: 0}}\n", ["scene.yaml", "time_constant_s"]),
+    (GOOD + "tactile: {marg: {gyro_noise_rad_s: -1}}\n", ["scene.yaml", "gyro_noise_rad_s"]),
+    (GOOD + "tactile: {device_seed: -3}\n", ["scene.yaml", "tactile.device_seed"]),
+    (GOOD + "madgwick: {gain: -1}\n", ["scene.yaml", "madgwick.gain"]),
+    (GOOD + "duration_s: -1\n", ["scene.yaml", "duration_s"]),
+    (GOOD + "profiles: [{port: arm.q_cmd, t_s: [0, 1], values: [[0, 1], [1]]}]\n",
+     ["scene.yaml", "profiles[0]", "values"]),
+    (GOOD + "profiles: [{port: p, t_s: [0], values: [[0]]}, {port: p, t_s: [0], values: [[1]]}]\n",
+     ["scene.yaml", "profiles[1]", "'p'"]),
+    (GOOD + "duration_s: 1\nduration_s: 2\n", ["scene.yaml", "duration_s", "twice"]),
+    # Parts that are not what their key says.
+    (GOOD_TABLE.replace("modules: [module]", "modules: [table]"),
+     ["scene.yaml", "modules", "'table'", "not a tactile module"]),
+    (GOOD_TABLE + "object_model: table\n", ["scene.yaml", "object_model", "free body"]),
 ])
 def test_bad_scene_files_name_file_and_key(tmp_path, text, words):
     path = _write(tmp_path, text)

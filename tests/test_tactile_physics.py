@@ -7,6 +7,7 @@ from pydrake.common.eigen_geometry import Quaternion
 from pydrake.math import RotationMatrix
 from pydrake.systems.analysis import Simulator
 
+from drake_tacto.builder import build_scene
 from drake_tacto.scene import InputProfile
 from drake_tacto.simulate import build_driven_diagram
 from drake_tacto.systems.tactile import GRAVITY_M_S2
@@ -190,3 +191,10 @@ def test_device_seed_keeps_the_modules_constants_across_runs():
     assert not np.array_equal(c.hard_iron, d.hard_iron)
     other_rig = draw_module_params(TactileConfig(device_seed=6), 4, seed=1)
     assert not np.array_equal(a.hard_iron, other_rig.hard_iron)
+
+
+@pytest.mark.parametrize("seed", [-1, 2**53, 1.5])
+def test_seed_out_of_the_exact_range_is_refused(seed):
+    # The seed travels as a double: beyond 2**53 two seeds would give the same noise.
+    with pytest.raises(ValueError, match="seed"):
+        build_scene(scenario("module_press"), seed=seed)

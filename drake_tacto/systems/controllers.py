@@ -157,7 +157,7 @@ class PressureGraspController(LeafSystem):
 
     From ``close_time_s`` each finger's tendon tension [N] follows an integral law on the
     mean pressure rise [kPa] of that finger's modules over their baselines (the mean reading
-    before ``close_time_s``): tension grows until the rise reaches ``target_rise_kPa`` and
+    before ``close_time_s``, and at least one sample each): tension grows until the rise reaches ``target_rise_kPa`` and
     then holds the grasp force there (the thesis used a fuzzy controller on pressure and
     micro-vibration; an integral pressure loop gives the same stable grasp). One update per
     sensor period.
@@ -191,7 +191,8 @@ class PressureGraspController(LeafSystem):
         kpa = np.array([data[m, : counts[m], 2].mean() if counts[m] else np.nan
                         for m in range(n)])
         base_sum, base_n = x[2:2 + n], x[2 + n:]
-        if context.get_time() < self._close:
+        # Closing waits for a baseline sample of every module, however early close_time_s is.
+        if context.get_time() < self._close or not np.all(base_n > 0):
             ok = np.isfinite(kpa)
             base_sum[ok] += kpa[ok]
             base_n[ok] += 1

@@ -43,7 +43,8 @@ class LearnedPolicySystem(LeafSystem):
     Timing: an initialization event runs the network on the observation at
     ``Simulator.Initialize()``; then a periodic discrete update runs it at
     ``t = k * update_period_s`` (k >= 1). As with any Drake discrete update, the new value
-    is visible for t in (t_k, t_{k+1}]; the output is zero until the first update.
+    is visible for t in (t_k, t_{k+1}]; before ``Initialize()`` (a bare context) the output
+    is zero.
 
     Windowed mode (``window`` set): the discrete state holds the last ``window``
     observations, oldest first; each update appends the current observation and the

@@ -29,7 +29,7 @@ import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
-from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.framework import BasicVector, Context, DiagramBuilder, LeafSystem, OutputPort
 from pydrake.systems.primitives import Multiplexer, ZeroOrderHold
 from pydrake.systems.sensors import Accelerometer, Gyroscope
 
@@ -42,6 +42,15 @@ TICK_SIZE = 25
 _Q, _F, _ACC, _GYRO = 0, 13, 19, 22
 
 GRAVITY_M_S2 = 9.80665
+MAX_SEED = 2**53 - 1
+"""Largest noise seed: the seed is a Drake numeric parameter (a double), exact up to 2**53."""
+
+
+def checked_seed(seed: int, key: str = "seed") -> int:
+    """``seed`` as an int in 0 … MAX_SEED, or a ValueError naming ``key``."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"{key} must be an integer in 0 … {MAX_SEED}, got {seed!r}")
+    return int(seed)
 
 
 @dataclass
@@ -391,7 +400,7 @@ class TactileSensorBank(LeafSystem):
         internal = np.zeros(self._o_lm + 10 * n)
         internal[self._o_lb:] = np.nan
 
-        self._seed_index = self.DeclareNumericParameter(BasicVector([float(seed)]))
+        self._seed_index = self.DeclareNumericParameter(BasicVector([float(checked_seed(seed))]))
         self.DeclareVectorInputPort("physics_ticks", self.ticks_per_update * n * TICK_SIZE)
         self._internal = self.DeclareDiscreteState(internal)
         self._baro = self.DeclareDiscreteState(self.baro_layout.empty())
@@ -411,9 +420,10 @@ class TactileSensorBank(LeafSystem):
                     c.get_discrete_state(self._internal).value()[lb: lb + 3]),
                 prerequisites_of_calc=ticket)
 
-    def set_seed(self, context, seed: int) -> None:  # noqa: ANN001
-        """Set the noise seed in this system's ``context``."""
-        context.get_mutable_numeric_parameter(self._seed_index).SetAtIndex(0, float(seed))
+    def set_seed(self, context: Context, seed: int) -> None:
+        """Set the noise seed (0 … MAX_SEED) in this system's ``context``."""
+        context.get_mutable_numeric_parameter(self._seed_index).SetAtIndex(
+            0, float(checked_seed(seed)))
 
     def module_params(self, seed: int) -> _ModuleParams:
         """Per-module clocks and calibration constants for ``seed``."""
