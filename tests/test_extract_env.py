@@ -37,9 +37,11 @@ _ENVS: dict[str, gym.Env] = {}
 
 
 def env_of(peg: str) -> gym.Env:
-    """One env per peg for the whole module (building costs about a second)."""
+    """One env per peg for the whole module (building costs about a second), grasping at
+    the nominal point (the geometric checks below measure the channel, not grasp errors)."""
     if peg not in _ENVS:
-        _ENVS[peg] = make_peg_extraction_env(peg=peg, orientation_deg=0.0, max_episode_steps=45)
+        _ENVS[peg] = make_peg_extraction_env(peg=peg, orientation_deg=0.0, max_episode_steps=45,
+                                             grasp_jitter_m=0.0)
     return _ENVS[peg]
 
 
@@ -225,3 +227,26 @@ def test_registered_env_passes_the_checker():
     obs_b, _ = env.reset(seed=3)
     np.testing.assert_array_equal(obs_a, obs_b)
     assert env.observation_space.contains(obs_a)
+
+
+def test_episodes_differ_by_seed_and_repeat_with_it():
+    """Each reset draws its own sensor noise and grasp point from the seed: training,
+    demonstrations and evaluation never replay one another's episodes."""
+    env = make_peg_extraction_env(peg="slanted", orientation_deg=45.0)
+    task = unwrap_task(env)
+    runs = {}
+    for seed in (1, 2, 1):
+        env.reset(seed=seed)
+        p_WE = task.target.p_WE.copy()
+        o, *_ = env.step(action_index("z+"))
+        runs.setdefault(seed, []).append((task.sensor_seed, task.grasp_error_m, p_WE, o))
+    (s1, e1, p1, o1), (s2, e2, p2, o2), (s1b, e1b, p1b, o1b) = runs[1][0], runs[2][0], runs[1][1]
+    assert (s1, e1) == (s1b, e1b)
+    np.testing.assert_array_equal(p1, p1b)
+    np.testing.assert_array_equal(o1, o1b)
+    assert s1 != s2 and e1 != e2
+    assert all(abs(e) <= task.config.grasp_jitter_m for e in e1 + e2)
+    assert not np.array_equal(o1, o2)
+    # The hand grasps at the drawn point: the targets differ by the drawn errors (1 mm scale).
+    assert abs(p1[2] - p2[2]) == pytest.approx(abs(e1[1] - e2[1]), abs=1e-12)
+    assert np.linalg.norm(p1[:2] - p2[:2]) == pytest.approx(abs(e1[0] - e2[0]), abs=1e-12)

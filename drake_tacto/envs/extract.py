@@ -119,8 +119,14 @@ class ExtractionConfig:
     """Slip of the peg in the grip that ends the episode [m]."""
     lost_reward: float = -0.5
     """Reward of the step that loses the peg (branch (a)'s value; see the module docstring)."""
-    sensor_seed: int = 0
-    """Seed of the modules' noise, clocks and calibration."""
+    sensor_seed: int | None = None
+    """Seed of the modules' noise, clocks and calibration; ``None``: each episode draws its
+    own from the env's ``np_random`` (so a seeded reset repeats an episode, and no two
+    episodes share their sensor noise)."""
+    grasp_jitter_m: float = 0.001
+    """Half-width of the uniform error of the grasp point [m], drawn per episode, along the
+    jaw faces (horizontal, away from the base) and in height: the arm never grasps the
+    seated peg twice at the same spot. 0 grasps at the nominal point every time."""
 
 
 @dataclass
@@ -197,7 +203,7 @@ class PegExtractionTask(Task):
 
     def _build(self, phi: float) -> _Built:
         scenario = placed_scenario(self.config.peg, phi)
-        scene = build_scene(scenario, meshcat=self.meshcat, seed=self.config.sensor_seed,
+        scene = build_scene(scenario, meshcat=self.meshcat, seed=self.config.sensor_seed or 0,
                             source=f"peg_{self.config.peg}.yaml")
         plant = scene.plant
         arm = plant.GetModelInstanceByName("arm")
@@ -212,6 +218,10 @@ class PegExtractionTask(Task):
 
     # ----------------------------------------------------------------- episode
     def _reset_state(self) -> None:
+        self.sensor_seed = self.config.sensor_seed or 0
+        """This episode's sensor seed."""
+        self.grasp_error_m = (0.0, 0.0)
+        """This episode's grasp-point error (along the jaw faces, up) [m]."""
         self._meas: dict[str, Any] = {}
         self._meas_time = -1.0
         self._q_prev: np.ndarray | None = None
@@ -219,10 +229,13 @@ class PegExtractionTask(Task):
         self._ik_failed = False
         self._last_terms: dict[str, float] = {}
 
-    def grasp_target(self) -> EndEffectorTarget:
-        """The commanded end-effector target that holds the seated peg."""
-        X_WH = self.built.X_WH
-        return EndEffectorTarget(X_WH.multiply([0.0, 0.0, GRASP_HEIGHT_M]), math.pi / 2)
+    def grasp_target(self, error_m: tuple[float, float] = (0.0, 0.0)) -> EndEffectorTarget:
+        """The commanded end-effector target that holds the seated peg; ``error_m``: the
+        grasp point's error (along the jaw faces away from the base, up) [m]."""
+        p_WE = self.built.X_WH.multiply([0.0, 0.0, GRASP_HEIGHT_M])
+        radial = np.array([p_WE[0], p_WE[1], 0.0]) / math.hypot(p_WE[0], p_WE[1])
+        p_WE = p_WE + error_m[0] * radial + np.array([0.0, 0.0, error_m[1]])
+        return EndEffectorTarget(p_WE, math.pi / 2)
 
     def reset(self, simulator: Simulator, context: Context,
               np_random: np.random.Generator) -> None:
@@ -231,8 +244,13 @@ class PegExtractionTask(Task):
         b = self.built
         scene, plant = b.scene, b.scene.plant
         pc = scene.plant_context(context)
-        scene.set_seed(context, self.config.sensor_seed)
-        self.target = self.grasp_target()
+        seed = self.config.sensor_seed
+        self.sensor_seed = int(np_random.integers(2**31)) if seed is None else int(seed)
+        scene.set_seed(context, self.sensor_seed)
+        jitter = self.config.grasp_jitter_m
+        self.grasp_error_m = (float(np_random.uniform(-jitter, jitter)),
+                              float(np_random.uniform(-jitter, jitter)))
+        self.target = self.grasp_target(self.grasp_error_m)
         self.q_ik = b.commander.solve(self.target)
         contact = self.spec.head_radius_m - b.surface_offset_m
         arm = b.commander.arm
@@ -263,7 +281,7 @@ class PegExtractionTask(Task):
         """Each module's barometer counts at zero load (its calibration baseline)."""
         sensors = self.built.scene.sensors
         baro = sensors.config.barometer
-        params = sensors.module_params(int(self.config.sensor_seed))
+        params = sensors.module_params(self.sensor_seed)
         lo, hi = baro.range_kPa
         return np.round((params.baro_baseline - lo) / (hi - lo) * (2 ** baro.bits - 1))
 

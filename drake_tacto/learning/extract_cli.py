@@ -38,7 +38,10 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     )
 
     if args.teleop:
-        path = teleoperate(args.peg, args.orientation, args.out, seed=args.seed)
+        from drake_tacto.learning.extract_demos import DEMO_SEED_BASE
+
+        path = teleoperate(args.peg, args.orientation, args.out,
+                           seed=DEMO_SEED_BASE + 900 + args.seed)
         print(f"wrote {path}")
         print(demo_summary(load_demos([path])))
         return 0
@@ -102,7 +105,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from drake_tacto.learning.extract_train import load_dqn
 
     model = load_dqn(args.model)
-    rows = T.evaluate(model, args.peg, episodes=args.episodes, seed=args.seed)
+    rows = T.evaluate(model, args.peg, episodes=args.episodes, seed=args.seed,
+                      orientations=(args.orientation,))
     print(json.dumps(rows, indent=1))
     if args.html:
         from drake_tacto.learning.extract_deploy import replay_html
@@ -122,7 +126,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     d.add_argument("--teleop", action="store_true", help="record one by keyboard in Meshcat")
     d.add_argument("--peg", choices=PEG_NAMES, default="vertical")
     d.add_argument("--orientation", type=float, default=0.0, help="hole orientation [deg]")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--seed", type=int, default=0,
+                   help="demonstration seed (episode seeds are kept apart from training's)")
     d.set_defaults(func=_cmd_demos)
 
     q = sub.add_parser("pretrain", help="train the 64-32-16 softmax network on demonstrations")

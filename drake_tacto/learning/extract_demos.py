@@ -243,13 +243,19 @@ def thesis_demo_plan() -> list[tuple[str, float, int]]:
     return plan
 
 
+DEMO_SEED_BASE = 1_000_000
+"""Reset seeds of the scripted demonstration set start here."""
+
+
 def write_demo_set(out_dir: str | Path, *, seed: int = 0, progress: bool = True,
                    planner: PlannerConfig | None = None,
                    plan: list[tuple[str, float, int]] | None = None) -> list[Path]:
     """Record the thesis' demonstration set with the scripted demonstrator.
 
     Files are named ``<peg>_<φ>deg_<k>.npz``; episode k of a condition uses seed
-    ``seed * 1000 + 100 * orientation index + k``.
+    ``DEMO_SEED_BASE + seed * 1000 + 100 * orientation index + k``, away from the seeds
+    that DQN training (its run seeds) and evaluation (``extract evaluate --seed``) reset
+    with, so that no learner meets a demonstration's own episode.
     """
     out_dir = Path(out_dir)
     paths = []
@@ -257,7 +263,7 @@ def write_demo_set(out_dir: str | Path, *, seed: int = 0, progress: bool = True,
     for peg, phi, k in tqdm(plan or thesis_demo_plan(), desc="demonstrations",
                             disable=not progress):
         env = envs.setdefault((peg, phi), make_peg_extraction_env(peg=peg, orientation_deg=phi))
-        ep_seed = seed * 1000 + 100 * ORIENTATIONS_DEG.index(phi) + k
+        ep_seed = DEMO_SEED_BASE + seed * 1000 + 100 * ORIENTATIONS_DEG.index(phi) + k
         demo = scripted_demo(peg, phi, seed=ep_seed, planner=planner, env=env)
         paths.append(save_demo(demo, out_dir / f"{peg}_{int(phi):03d}deg_{k}.npz"))
     return paths

@@ -148,7 +148,7 @@ def build_deployed(model: Any, peg: str, *, orientation_deg: float = 0.0, seed: 
     env.reset(seed=int(seed))
     cfg = task.config
     scene = build_scene(placed_scenario(peg, orientation_deg), meshcat=meshcat,
-                        seed=cfg.sensor_seed)
+                        seed=task.sensor_seed)
     builder = DiagramBuilder()
     inner = builder.AddNamedSystem("scene", scene.diagram)
     arm = scene.plant.GetModelInstanceByName("arm")
@@ -184,7 +184,7 @@ def build_deployed(model: Any, peg: str, *, orientation_deg: float = 0.0, seed: 
     sub.SetDiscreteState(env_ctx.get_discrete_state())
     for i in range(env_ctx.num_abstract_states()):
         sub.get_mutable_abstract_state(i).SetFrom(env_ctx.get_abstract_state(i))
-    scene.set_seed(ctx, cfg.sensor_seed)
+    scene.set_seed(ctx, task.sensor_seed)
     controller.GetMyMutableContextFromRoot(ctx).get_mutable_discrete_state(0).SetFromVector(
         controller.initial_state(task))
     return simulator, {"task": task, "scene": scene, "controller": controller,
