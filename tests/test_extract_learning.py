@@ -1,6 +1,7 @@
 """Demonstration files, pretraining, the DQN initialised from it, a short DQN run, the CLI,
 teleoperation through a key source, deployment in the Diagram, simulation failures."""
 
+import json
 import warnings
 
 import gymnasium as gym
@@ -81,12 +82,21 @@ def _write_raw(path, **changes):
     ({"pressure": None}, "pressure", "missing"),
     ({"pressure": np.full((12, 2), np.nan)}, "pressure", "finite"),
     ({"format": np.array("something/else")}, "format", "expected"),
+    ({"orientation_deg": np.array("abc")}, "orientation_deg", "a number"),
+    ({"seed": np.array(1.5)}, "seed", "an integer"),
 ])
 def test_bad_demonstration_files_give_clear_errors(tmp_path, changes, key, text):
     path = _write_raw(tmp_path / "bad.npz", **changes)
     with pytest.raises(DemoError) as err:
         load_demo(path)
     assert str(path) in str(err.value) and f"'{key}'" in str(err.value) and text in str(err.value)
+
+
+def test_truncated_demonstration_file_is_named(tmp_path):
+    path = save_demo(synthetic_demo(), tmp_path / "d.npz")
+    path.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(DemoError, match=r"d\.npz: not a readable npz archive"):
+        load_demo(path)
 
 
 def test_object_arrays_are_refused_without_unpickling(tmp_path):
@@ -111,6 +121,18 @@ def test_pretraining_lowers_its_loss_and_round_trips(tmp_path):
     torch.testing.assert_close(net.proba(x).sum(dim=1), torch.ones(len(x)))
     with pytest.raises(ValueError, match="at least one"):
         pretrain([])
+    # A sidecar of another architecture, a broken one, a missing one: errors name the file.
+    sidecar = path.with_suffix(".json")
+    meta = json.loads(sidecar.read_text())
+    sidecar.write_text(json.dumps({**meta, "net_arch": [8, 4]}))
+    with pytest.raises(ValueError, match=r"net\.safetensors: weights do not fit .*\[8, 4\]"):
+        load_pretrained(path)
+    sidecar.write_text("{")
+    with pytest.raises(ValueError, match=r"net\.json: not valid JSON"):
+        load_pretrained(path)
+    sidecar.unlink()
+    with pytest.raises(FileNotFoundError, match=r"net\.json not found"):
+        load_pretrained(path)
 
 
 class _SpacesOnly(gym.Env):

@@ -137,3 +137,12 @@ def test_failed_write_keeps_existing_file(tmp_path, record, monkeypatch):
         write_run(path, synthetic_run(4, n_modules=2, duration_s=1.0))
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["run.npz"]
+
+
+def test_truncated_run_file_is_named(tmp_path, record):
+    path = write_run(tmp_path / "run.npz", record)
+    path.write_bytes(path.read_bytes()[:300])
+    with pytest.raises(RunFormatError, match=r"run\.npz: not a readable npz run file"):
+        read_run(path)
+    with pytest.raises(RunFormatError, match=r"nowhere\.npz: run file not found"):
+        read_run(tmp_path / "nowhere.npz")

@@ -61,8 +61,7 @@ def test_csv_round_trip(tmp_path, record):
         )
         mag.append(np.column_stack([m.marg_t_s + T0, np.full(len(m.marg_t_s), i), m.mag_gauss]))
     pressure = np.vstack(pressure)
-    pressure = np.vstack([pressure, pressure[:3]])  # repeated samples are dropped
-    _write_csv(tmp_path / "pressure.csv", ["t_s", "module", "counts"], pressure[::-1])
+    _write_csv(tmp_path / "pressure.csv", ["t_s", "module", "counts"], pressure)
     _write_csv(
         tmp_path / "imu.csv", ["t_s", "module", "ax", "ay", "az", "gx", "gy", "gz"], np.vstack(imu)
     )
@@ -80,6 +79,49 @@ def test_csv_round_trip(tmp_path, record):
     assert back.meta["t0_s"] == pytest.approx(T0 + _earliest(record))
     assert back.meta["config"]["importer"] == "csv"
     _assert_same_run(read_run(write_run(tmp_path / "run.npz", back)), record, atol=1e-6)
+
+
+def _csv_run(tmp_path, record, pressure_rows=None):
+    """The run as CSV files; ``pressure_rows`` edits the pressure table first."""
+    table = {"pressure": [], "imu": [], "mag": []}
+    for i, m in enumerate(record.modules):
+        n, k = len(m.baro_t_s), len(m.marg_t_s)
+        table["pressure"].append(np.column_stack([m.baro_t_s, np.full(n, i), m.baro_counts]))
+        table["imu"].append(np.column_stack([m.marg_t_s, np.full(k, i), m.acc_m_s2, m.gyro_rad_s]))
+        table["mag"].append(np.column_stack([m.marg_t_s, np.full(k, i), m.mag_gauss]))
+    pressure = np.vstack(table["pressure"])
+    if pressure_rows is not None:
+        pressure = pressure_rows(pressure)
+    _write_csv(tmp_path / "pressure.csv", ["t_s", "module", "counts"], pressure)
+    _write_csv(tmp_path / "imu.csv", ["t_s", "module", "ax", "ay", "az", "gx", "gy", "gz"],
+               np.vstack(table["imu"]))
+    _write_csv(tmp_path / "mag.csv", ["t_s", "module", "mx", "my", "mz"], np.vstack(table["mag"]))
+    _write_csv(tmp_path / "angle.csv", ["t_s", "yaw_rad"],
+               np.column_stack([record.camera_t_s, record.camera_yaw_rad]))
+    return tmp_path
+
+
+def test_backwards_or_nan_timestamps_are_errors_unless_reordered(tmp_path, record):
+    def swap(p):  # module 0's samples 5 and 6 change places; sample 7 is given twice
+        p = p.copy()
+        p[[5, 6]] = p[[6, 5]]
+        return np.insert(p, 8, p[7], axis=0)
+
+    src = _csv_run(tmp_path, record, swap)
+    with pytest.raises(ValueError, match=r"pressure\.csv|module 0 pressure") as info:
+        import_csv_run(src)
+    assert "sample 6" in str(info.value) and "backwards" in str(info.value)
+    back = import_csv_run(src, reorder=True)
+    _assert_same_run(back, record, atol=1e-9)
+    assert back.meta["reordered_samples"] == {"module 0 pressure": 3}
+
+    def nan_time(p):
+        p = p.copy()
+        p[4, 0] = np.nan
+        return p
+
+    with pytest.raises(ValueError, match=r"module 0 pressure: timestamp of sample 4 is nan"):
+        import_csv_run(_csv_run(tmp_path, record, nan_time), reorder=True)
 
 
 def test_csv_missing_column(tmp_path, record):

@@ -118,6 +118,17 @@ def test_missing_and_extra_tensors(tmp_path, windows):
     safetensors.torch.save_file({**tensors, "bogus": torch.zeros(2)}, path)
     with pytest.raises(ValueError, match=r"m\.safetensors: unexpected tensor 'bogus'"):
         load_model(path)
+    sidecar = json.loads(sidecar_path(path).read_text())
+    sidecar_path(path).write_text("{")
+    with pytest.raises(ValueError, match=r"m\.json: not valid JSON"):
+        load_model(path)
+    sidecar_path(path).write_text(json.dumps({k: v for k, v in sidecar.items()
+                                              if k != "feature_names"}))
+    with pytest.raises(ValueError, match=r"m\.json: missing key 'feature_names'"):
+        load_model(path)
+    sidecar_path(path).write_text(json.dumps({**sidecar, "spec": {"kind": "gru"}}))
+    with pytest.raises(ValueError, match=r"m\.json: key 'spec' does not describe a model"):
+        load_model(path)
     sidecar_path(path).unlink()
     with pytest.raises(ValueError, match="architecture sidecar .*m.json not found"):
         load_model(path)

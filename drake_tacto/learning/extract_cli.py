@@ -22,7 +22,9 @@ from pathlib import Path
 from drake_tacto.learning.extract_pegs import PEG_NAMES
 
 
-def _demo_paths(path: Path) -> list[Path]:
+def _demo_paths(path: Path | None) -> list[Path]:
+    if path is None:
+        raise ValueError("--experiment needs --demos DIR (a demonstration set)")
     paths = sorted(path.glob("*.npz")) if path.is_dir() else [path]
     if not paths:
         raise FileNotFoundError(f"{path}: no demonstration files (*.npz)")

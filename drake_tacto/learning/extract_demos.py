@@ -33,6 +33,7 @@ the key.
 from __future__ import annotations
 
 import io
+import zipfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,6 +119,10 @@ def _validate(a: dict[str, np.ndarray], name: str) -> None:
             raise DemoError(f"{name}: key {key!r} is missing")
     if str(a["format"]) != FORMAT:
         raise DemoError(f"{name}: key 'format' is {str(a['format'])!r}, expected {FORMAT!r}")
+    for key, kind, what in (("orientation_deg", "fi", "a number"), ("seed", "i", "an integer"),
+                            ("success", "b", "true or false")):
+        if a[key].shape != () or a[key].dtype.kind not in kind:
+            raise DemoError(f"{name}: key {key!r} must be {what}, got {a[key]!r}")
     if str(a["peg"]) not in PEG_NAMES:
         raise DemoError(f"{name}: key 'peg' is {str(a['peg'])!r}, not one of {list(PEG_NAMES)}")
     actions = a["actions"]
@@ -150,7 +155,7 @@ def load_demo(path: str | Path) -> Demonstration:
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
         raise DemoError(f"{path}: not a readable npz archive ({err})") from None
     _validate(arrays, str(path))
     return Demonstration(

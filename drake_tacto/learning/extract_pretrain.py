@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from stable_baselines3.common.torch_layers import create_mlp
 
@@ -205,12 +206,27 @@ def load_pretrained(path: str | Path) -> PretrainNet:
     path = Path(path).with_suffix(".safetensors")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: pretrained network not found")
-    meta = json.loads(path.with_suffix(".json").read_text())
+    sidecar = path.with_suffix(".json")
+    if not sidecar.is_file():
+        raise FileNotFoundError(f"{path}: architecture sidecar {sidecar} not found")
+    try:
+        meta = json.loads(sidecar.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{sidecar}: not valid JSON ({err})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{sidecar}: not a pretrained-network sidecar")
     if meta.get("actions") != list(ACTIONS):
         raise ValueError(f"{path}: key 'actions' is {meta.get('actions')}, this version uses "
                          f"{list(ACTIONS)}")
+    for key in ("obs_size", "n_actions", "net_arch"):
+        if key not in meta:
+            raise ValueError(f"{sidecar}: missing key {key!r}")
     net = PretrainNet(meta["obs_size"], meta["n_actions"], tuple(meta["net_arch"]))
-    net.load_state_dict(load_file(str(path)))
+    try:
+        net.load_state_dict(load_file(str(path)))
+    except (RuntimeError, OSError, SafetensorError) as err:
+        raise ValueError(f"{path}: weights do not fit the sidecar's architecture "
+                         f"{meta['net_arch']} ({err})") from None
     return net
 
 

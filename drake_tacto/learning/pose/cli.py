@@ -67,12 +67,12 @@ def _import(args: argparse.Namespace) -> int:
             "run_index": args.run_index}
     if args.source.is_dir() and not (args.source / "metadata.yaml").exists() \
             and not list(args.source.glob("*.db3")) and not list(args.source.glob("*.mcap")):
-        record = import_csv_run(args.source, meta=meta)
+        record = import_csv_run(args.source, meta=meta, reorder=args.reorder)
     else:
         topics = BagTopics(pressure=tuple(args.pressure), imu=tuple(args.imu),
                            mag=tuple(args.mag), angle=args.angle,
                            angle_in_degrees=args.angle_in_degrees)
-        record = import_bag_run(args.source, topics, meta=meta)
+        record = import_bag_run(args.source, topics, meta=meta, reorder=args.reorder)
     print(f"wrote {write_run(args.out, record)}")
     return 0
 
@@ -139,4 +139,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mag", nargs="*", default=[], help="bag magnetic-field topics, per module")
     p.add_argument("--angle", default="/camera/angle", help="bag camera-angle topic")
     p.add_argument("--angle-in-degrees", action="store_true")
+    p.add_argument("--reorder", action="store_true",
+                   help="sort out-of-order timestamps and drop repeated ones (else an error)")
     p.set_defaults(func=_import)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -216,6 +217,17 @@ def write_run(path: str | os.PathLike[str], record: RunRecord, *, compress: bool
 def read_run(path: str | os.PathLike[str]) -> RunRecord:
     """Read and validate one run file; raises :class:`RunFormatError` naming file and key."""
     path = Path(path)
+    if not path.is_file():
+        raise RunFormatError(f"{path}: run file not found")
+    try:
+        return _read_run(path)
+    except (OSError, EOFError, zipfile.BadZipFile, ValueError) as err:
+        if isinstance(err, RunFormatError):
+            raise
+        raise RunFormatError(f"{path}: not a readable npz run file ({err})") from None
+
+
+def _read_run(path: Path) -> RunRecord:
     with np.load(path, allow_pickle=False) as archive:
         files = set(archive.files)
         if META_KEY not in files:

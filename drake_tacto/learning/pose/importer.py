@@ -27,8 +27,10 @@ Two sources:
     Times are the header stamps where the message has one (``use_header_stamp``), else
     the bag's receive time.
 
-Common steps: each stream is sorted by time and samples with a repeated timestamp are
-dropped (first kept); the magnetometer is taken at its sample closest to each IMU sample
+Common steps: each stream's timestamps must be finite and increase (an error names the
+stream and the sample otherwise; ``reorder=True``, ``--reorder`` on the command line, sorts
+them instead, drops repeated times, first kept, and counts what it changed in
+``meta["reordered_samples"]``); the magnetometer is taken at its sample closest to each IMU sample
 to form the MARG stream; times are shifted so the earliest sample of the run is at 0 s
 (the original time of 0 s is kept in ``meta["t0_s"]``). ``meta["source"]`` is ``"real"``.
 """
@@ -72,27 +74,48 @@ class _Streams:
     mag: list[tuple[np.ndarray, np.ndarray]]
 
 
-def _sorted_unique(t: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _ordered(t: np.ndarray, values: np.ndarray, stream: str, source: str, reorder: bool,
+             fixed: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The stream's samples in time order: an error for a NaN time, and (unless
+    ``reorder``) for a time that does not increase; ``reorder`` sorts and drops repeated
+    times (first kept) and counts the samples it moved or dropped in ``fixed``."""
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise ValueError(f"{source}: {stream}: timestamp of sample {bad[0]} is {t[bad[0]]}")
+    back = np.flatnonzero(np.diff(t) <= 0)
+    if back.size == 0:
+        return t, values
+    if not reorder:
+        k = back[0] + 1
+        raise ValueError(f"{source}: {stream}: timestamps go backwards or repeat at sample {k} "
+                         f"({t[k - 1]!r} then {t[k]!r}); import with reorder=True "
+                         f"(`--reorder`) to sort the samples and drop repeated times")
     order = np.argsort(t, kind="stable")
     t, values = t[order], values[order]
     keep = np.concatenate([[True], np.diff(t) > 0])
+    fixed[stream] = int(np.count_nonzero(order != np.arange(len(order))) + np.count_nonzero(~keep))
     return t[keep], values[keep]
 
 
-def _assemble(streams: _Streams, source: str, meta: dict[str, Any]) -> RunRecord:
-    """Sort, de-duplicate, merge IMU+mag, shift the time origin and validate."""
+def _assemble(streams: _Streams, source: str, meta: dict[str, Any],
+              reorder: bool = False) -> RunRecord:
+    """Order (see :func:`_ordered`), merge IMU+mag, shift the time origin and validate."""
     everything = [streams.camera, *streams.pressure, *streams.imu, *streams.mag]
-    t0 = min((float(np.min(t)) for t, _ in everything if len(t)), default=0.0)
-    cam_t, cam_yaw = _sorted_unique(streams.camera[0] - t0, streams.camera[1])
+    finite = [t[np.isfinite(t)] for t, _ in everything]
+    t0 = min((float(np.min(t)) for t in finite if len(t)), default=0.0)
+    fixed: dict[str, int] = {}
+    cam_t, cam_yaw = _ordered(streams.camera[0] - t0, streams.camera[1], "camera angle",
+                              source, reorder, fixed)
     modules = []
     for i, (pressure, imu, mag) in enumerate(
         zip(streams.pressure, streams.imu, streams.mag, strict=True)
     ):
         if len(mag[0]) == 0:
             raise ValueError(f"{source}: module {i} has no magnetometer samples")
-        tb, counts = _sorted_unique(pressure[0] - t0, pressure[1])
-        tm, imu_v = _sorted_unique(imu[0] - t0, imu[1])
-        tg, mag_v = _sorted_unique(mag[0] - t0, mag[1])
+        tb, counts = _ordered(pressure[0] - t0, pressure[1], f"module {i} pressure", source,
+                              reorder, fixed)
+        tm, imu_v = _ordered(imu[0] - t0, imu[1], f"module {i} imu", source, reorder, fixed)
+        tg, mag_v = _ordered(mag[0] - t0, mag[1], f"module {i} mag", source, reorder, fixed)
         modules.append(
             ModuleStreams(
                 baro_t_s=tb,
@@ -104,6 +127,8 @@ def _assemble(streams: _Streams, source: str, meta: dict[str, Any]) -> RunRecord
             )
         )
     meta = {"source": "real", **meta, "n_modules": len(modules), "t0_s": t0}
+    if reorder:
+        meta["reordered_samples"] = fixed
     return validate_record(RunRecord(cam_t, cam_yaw.reshape(-1), modules, meta), source)
 
 
@@ -151,6 +176,7 @@ def import_csv_run(
     *,
     meta: dict[str, Any] | None = None,
     layout: CsvLayout | None = None,
+    reorder: bool = False,
 ) -> RunRecord:
     """Import one run from a directory of per-topic CSV files (see the module docstring)."""
     directory = Path(directory)
@@ -174,7 +200,7 @@ def import_csv_run(
     yaw = np.deg2rad(angle["yaw_deg"]) if degrees else angle["yaw_rad"]
     info = {"config": {"importer": "csv", "path": str(directory), "layout": asdict(layout)}}
     streams = _Streams((angle["t_s"], yaw), pressure, imu, mag)
-    return _assemble(streams, str(directory), {**info, **(meta or {})})
+    return _assemble(streams, str(directory), {**info, **(meta or {})}, reorder)
 
 
 # --------------------------------------------------------------------------- bags
@@ -237,7 +263,8 @@ _ALLOWED = {
 
 
 def import_bag_run(
-    path: str | os.PathLike[str], topics: BagTopics, *, meta: dict[str, Any] | None = None
+    path: str | os.PathLike[str], topics: BagTopics, *, meta: dict[str, Any] | None = None,
+    reorder: bool = False,
 ) -> RunRecord:
     """Import one run from a ROS 1 ``.bag`` file or a ROS 2 bag directory."""
     path = Path(path)
@@ -285,4 +312,4 @@ def import_bag_run(
         [stream(t) for t in topics.mag],
     )
     info = {"config": {"importer": "rosbags", "path": str(path), "topics": asdict(topics)}}
-    return _assemble(streams, str(path), {**info, **(meta or {})})
+    return _assemble(streams, str(path), {**info, **(meta or {})}, reorder)

@@ -545,12 +545,22 @@ def load_model(path: str | os.PathLike[str]) -> YawModel:
     path, sidecar = Path(path), sidecar_path(path)
     if not sidecar.is_file():
         raise ValueError(f"{path}: architecture sidecar {sidecar} not found")
-    info = json.loads(sidecar.read_text())
-    if info.get("format") != MODEL_FORMAT:
+    try:
+        info = json.loads(sidecar.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{sidecar}: not valid JSON ({err})") from None
+    if not isinstance(info, dict) or info.get("format") != MODEL_FORMAT:
         raise ValueError(f"{sidecar}: not a {MODEL_FORMAT} sidecar")
-    spec = ModelSpec.from_dict(info["spec"])
-    n = spec.n_features
-    model = build_model(spec, Standardizer(np.zeros(n), np.ones(n)), tuple(info["feature_names"]))
+    for key in ("spec", "feature_names"):
+        if key not in info:
+            raise ValueError(f"{sidecar}: missing key {key!r}")
+    try:
+        spec = ModelSpec.from_dict(info["spec"])
+        n = spec.n_features
+        model = build_model(spec, Standardizer(np.zeros(n), np.ones(n)),
+                            tuple(info["feature_names"]))
+    except (TypeError, ValueError, KeyError) as err:
+        raise ValueError(f"{sidecar}: key 'spec' does not describe a model ({err})") from None
     expected = {k: tuple(v.shape) for k, v in model.weight_tensors().items()}
     expected |= {"standardizer.mean": (n,), "standardizer.std": (n,)}
     try:
