@@ -1,11 +1,13 @@
-"""Atomic file writes: a temporary file beside the target, then a rename."""
+"""Atomic file writes (a temporary file beside the target, then a rename) and checked JSON
+reads."""
 
 import contextlib
+import json
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> Path:
@@ -34,3 +36,18 @@ def write_atomically(path: str | os.PathLike[str], data: str | bytes) -> Path:
     """Write text (UTF-8) or bytes to ``path`` atomically."""
     payload = data.encode() if isinstance(data, str) else data
     return atomic_write(path, lambda f: f.write(payload))
+
+
+def read_json_mapping(path: str | os.PathLike[str], keys: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A JSON object from ``path`` holding ``keys``; ValueError naming the file (and key)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    for key in keys:
+        if key not in data:
+            raise ValueError(f"{path}: missing key {key!r}")
+    return data

@@ -145,12 +145,26 @@ def test_tiny_training_loss_falls(runs):
 def test_window_sweep_outputs(dataset, tmp_path):
     result = run_window_sweep(dataset, tmp_path, "quick", "cpu", 7, config=TINY, progress=False)
     # lstm at windows 5 and 10 (4 folds x 2 iterations), gru and the distilled lstm at 10
-    # (x 2), ridge/linear x 1.
-    assert len(result.fits) == 8 + 8 + 8 + 8 + 4 + 4
+    # (x 2), ridge/ridge_tuned/linear x 1.
+    assert len(result.fits) == 8 + 8 + 8 + 8 + 4 + 4 + 4
     assert [r["window"] for r in result.window_rows] == [5, 10]
     assert [r["model"] for r in result.comparison_rows] == [
-        "lstm", "gru", "lstm_distilled", "ridge", "linear"
+        "lstm", "gru", "lstm_distilled", "ridge", "ridge_tuned", "linear"
     ]
+    # ridge_tuned keeps, per fold, the penalty with the lowest validation MAE.
+    windows = windows_for(load_runs(dataset, TINY), 10, TINY)
+    folds = rolling_folds(windows, TINY.n_splits)
+    for fit in [f for f in result.fits if f.kind == "ridge_tuned"]:
+        train, val = windows.select(folds[fit.fold].train), windows.select(folds[fit.fold].val)
+        maes = {}
+        for alpha in TINY.ridge_alphas:
+            m, _ = fit_model(ModelSpec("ridge", windows.n_features, 10, ridge_alpha=alpha), train)
+            maes[alpha] = np.mean(np.abs(m.predict(val.gather()) - val.y))
+        assert fit.ridge_alpha == min(maes, key=maes.get)
+        assert fit.metrics["mae"] == pytest.approx(min(maes.values()), rel=1e-9)
+    plain_ridge = {f.fold: f for f in result.fits if f.kind == "ridge"}
+    assert all(f.metrics["mae"] <= plain_ridge[f.fold].metrics["mae"] + 1e-12
+               for f in result.fits if f.kind == "ridge_tuned")
     student = [f for f in result.fits if f.kind == "lstm_distilled"]
     plain = {(f.fold, f.iteration): f for f in result.fits if f.kind == "gru"}
     assert all(f.n_train > plain[f.fold, f.iteration].n_train for f in student)

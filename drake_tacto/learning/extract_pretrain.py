@@ -50,7 +50,7 @@ from safetensors.torch import load_file, save_file
 from stable_baselines3.common.torch_layers import create_mlp
 
 from drake_tacto.envs.extract import OBS_SIZE
-from drake_tacto.io import write_atomically
+from drake_tacto.io import read_json_mapping, write_atomically
 from drake_tacto.learning.extract_demos import Demonstration
 from drake_tacto.learning.extract_motion import ACTIONS
 
@@ -209,18 +209,11 @@ def load_pretrained(path: str | Path) -> PretrainNet:
     sidecar = path.with_suffix(".json")
     if not sidecar.is_file():
         raise FileNotFoundError(f"{path}: architecture sidecar {sidecar} not found")
-    try:
-        meta = json.loads(sidecar.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{sidecar}: not valid JSON ({err})") from None
-    if not isinstance(meta, dict):
-        raise ValueError(f"{sidecar}: not a pretrained-network sidecar")
+    meta = read_json_mapping(sidecar)
     if meta.get("actions") != list(ACTIONS):
         raise ValueError(f"{path}: key 'actions' is {meta.get('actions')}, this version uses "
                          f"{list(ACTIONS)}")
-    for key in ("obs_size", "n_actions", "net_arch"):
-        if key not in meta:
-            raise ValueError(f"{sidecar}: missing key {key!r}")
+    meta = read_json_mapping(sidecar, ("obs_size", "n_actions", "net_arch"))
     net = PretrainNet(meta["obs_size"], meta["n_actions"], tuple(meta["net_arch"]))
     try:
         net.load_state_dict(load_file(str(path)))

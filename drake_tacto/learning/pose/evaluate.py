@@ -77,7 +77,10 @@ class EvalConfig:
         train: optimiser settings (thesis: 400 epochs, batch 128, lr 0.00025).
         lstm_recurrent, lstm_dense: thesis LSTM sizes (512, 256) and (128, 64, 32).
         gru_recurrent, gru_dense: compact GRU sizes (64,) and (32,).
-        ridge_alpha: ridge L2 penalty on standardised inputs.
+        ridge_alpha: ridge L2 penalty on standardised inputs (scikit-learn's default 1).
+        ridge_alphas: penalties that ``ridge_tuned`` tries on every fold; it keeps the one
+            with the lowest validation MAE, the same selection that the networks get from
+            keeping their best epoch (the thesis' ridge row has no such selection).
         label_stride: keep every k-th label (1: all) to subsample for quick runs.
         max_runs: use only the first runs in time order (None: all).
         run_order: ``"name"`` (file name) or ``"meta"`` (meta run_index, object name, file).
@@ -96,7 +99,7 @@ class EvalConfig:
     n_splits: int = 4
     iterations: int = 6
     sweep_models: tuple[str, ...] = ("lstm",)
-    compare_models: tuple[str, ...] = ("lstm", "gru", "ridge", "linear")
+    compare_models: tuple[str, ...] = ("lstm", "gru", "ridge", "ridge_tuned", "linear")
     compare_window: int = 40
     train: TrainConfig = field(default_factory=TrainConfig)
     lstm_recurrent: tuple[int, ...] = (512, 256)
@@ -104,6 +107,7 @@ class EvalConfig:
     gru_recurrent: tuple[int, ...] = (64,)
     gru_dense: tuple[int, ...] = (32,)
     ridge_alpha: float = 1.0
+    ridge_alphas: tuple[float, ...] = (1.0, 10.0, 100.0, 1000.0, 10000.0)
     label_stride: int = 1
     max_runs: int | None = None
     run_order: str = "name"
@@ -116,6 +120,8 @@ class EvalConfig:
     distill_stride: int = 2
 
     def __post_init__(self) -> None:
+        if not self.ridge_alphas or min(self.ridge_alphas) <= 0:
+            raise ValueError(f"ridge_alphas must be positive penalties, got {self.ridge_alphas}")
         if self.distill_kind is None:
             return
         if self.distill_kind not in RECURRENT_KINDS:
@@ -151,6 +157,8 @@ class EvalConfig:
             "lstm": (self.lstm_recurrent, self.lstm_dense),
             "gru": (self.gru_recurrent, self.gru_dense),
         }.get(kind, ((), ()))
+        if kind == "ridge_tuned":  # the penalty is chosen per fold (cross_validate)
+            kind = "ridge"
         return ModelSpec(kind, n_features, window, *sizes, ridge_alpha=self.ridge_alpha)
 
     def to_dict(self) -> dict[str, Any]:
@@ -363,6 +371,8 @@ class FitResult:
     history: TrainHistory
     val_index: np.ndarray
     y_pred: np.ndarray
+    ridge_alpha: float | None = None
+    """The ridge penalty of a ridge fit (chosen on validation for ``ridge_tuned``)."""
 
 
 @dataclass
@@ -394,6 +404,8 @@ def cross_validate(
     With ``teachers`` (the (fold, iteration) models of another cross-validation), each fit
     trains on :func:`distillation_windows` labelled by its teacher. ``name`` names the
     fits (default: the kind); ``keep_models`` keeps every fit's model in the result.
+    ``name="ridge_tuned"`` fits a ridge per ``config.ridge_alphas`` on every fold and keeps
+    the one with the lowest validation MAE.
     """
     name = name or spec.kind
     folds = rolling_folds(windows, config.n_splits)
@@ -415,16 +427,27 @@ def cross_validate(
                     windows, fold.train, teachers[fold.index, it], config.distill_stride
                 )
                 assert_disjoint_rows(train, val)
-            model, history = fit_model(
-                spec,
-                train,
-                val,
-                config=config.train,
-                device=device,
-                seed=fit_seed,
-                progress=progress,
-            )
-            y_pred = model.predict(val.gather())
+            candidates = (
+                [dataclasses.replace(spec, ridge_alpha=a) for a in config.ridge_alphas]
+                if name == "ridge_tuned" else [spec]
+            )  # fmt: skip
+            best = None
+            for candidate in candidates:
+                model, history = fit_model(
+                    candidate,
+                    train,
+                    val,
+                    config=config.train,
+                    device=device,
+                    seed=fit_seed,
+                    progress=progress,
+                )
+                y_pred = model.predict(val.gather())
+                mae = float(np.mean(np.abs(y_pred - val.y)))
+                if best is None or mae < best[0]:
+                    best = (mae, candidate, model, history, y_pred)
+            assert best is not None
+            _, chosen, model, history, y_pred = best
             fit = FitResult(
                 kind=name,
                 window=spec.window,
@@ -438,6 +461,7 @@ def cross_validate(
                 history=history,
                 val_index=fold.val,
                 y_pred=y_pred,
+                ridge_alpha=chosen.ridge_alpha if chosen.kind == "ridge" else None,
             )
             fits.append(fit)
             if keep_models:
@@ -556,6 +580,9 @@ def run_window_sweep(
             architectures[kind] = describe(spec) + (
                 f", distilled from the {config.teacher.upper()}" if distilled else ""
             )
+            if kind == "ridge_tuned":
+                alphas = ", ".join(f"{a:g}" for a in config.ridge_alphas)
+                architectures[kind] = f"ridge, alpha per fold from ({alphas}) on validation"
             result = cross_validate(
                 windows, spec, config, device=device, seed=seed, progress=progress,
                 teachers=teachers if distilled else None, name=kind,

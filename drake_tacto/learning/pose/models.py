@@ -46,7 +46,7 @@ from threadpoolctl import threadpool_limits
 from torch import nn
 from tqdm.auto import tqdm
 
-from drake_tacto.io import atomic_write
+from drake_tacto.io import atomic_write, read_json_mapping
 from drake_tacto.learning.pose.windows import Standardizer, WindowSet
 
 RECURRENT_KINDS = ("lstm", "gru")
@@ -545,15 +545,10 @@ def load_model(path: str | os.PathLike[str]) -> YawModel:
     path, sidecar = Path(path), sidecar_path(path)
     if not sidecar.is_file():
         raise ValueError(f"{path}: architecture sidecar {sidecar} not found")
-    try:
-        info = json.loads(sidecar.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{sidecar}: not valid JSON ({err})") from None
-    if not isinstance(info, dict) or info.get("format") != MODEL_FORMAT:
+    info = read_json_mapping(sidecar)
+    if info.get("format") != MODEL_FORMAT:
         raise ValueError(f"{sidecar}: not a {MODEL_FORMAT} sidecar")
-    for key in ("spec", "feature_names"):
-        if key not in info:
-            raise ValueError(f"{sidecar}: missing key {key!r}")
+    info = read_json_mapping(sidecar, ("spec", "feature_names"))
     try:
         spec = ModelSpec.from_dict(info["spec"])
         n = spec.n_features

@@ -33,6 +33,7 @@ MODEL_NAMES = {
     "lstm_distilled": "LSTM (compact), distilled",
     "gru_distilled": "GRU (compact), distilled",
     "ridge": "Ridge regressor",
+    "ridge_tuned": "Ridge regressor, α chosen on validation",
     "linear": "Linear regressor",
 }
 """Display name of each model name of the cross-validation (a kind, or ``{kind}_distilled``
@@ -158,7 +159,8 @@ def write_fits_csv(path: Path, fits: Sequence[FitResult]) -> Path:
         {
             "model": f.kind, "window": f.window, "fold": f.fold, "iteration": f.iteration,
             "seed": f.seed, **f.metrics, "n_train": f.n_train, "n_val": f.n_val,
-            "n_purged": f.n_purged, "best_epoch": f.history.best_epoch, "seconds": f.history.seconds,
+            "n_purged": f.n_purged, "best_epoch": f.history.best_epoch,
+            "ridge_alpha": f.ridge_alpha, "seconds": f.history.seconds,
         }
         for f in fits
     ]  # fmt: skip
