@@ -86,22 +86,27 @@ def test_physical_attempts(error_m, expected):
 
 
 def test_seed_determinism_and_clipping(env):
-    def rollout(seed):
+    def rollout(seed, actions):
         obs, info = env.reset(seed=seed)
-        out = [obs]
-        for a in (0.3, 5.0):
+        out, infos = [obs], []
+        for a in actions:
             obs, r, te, tr, info = env.step(np.array([a], dtype=np.float32))
             out.append(np.r_[obs, r, info["y_target_m"]])
+            infos.append(info)
             if te or tr:
                 break
-        return np.concatenate(out), info
+        return np.concatenate(out), infos
 
-    a, info = rollout(7)
-    b, _ = rollout(7)
+    a, _ = rollout(7, (0.3, 0.1))
+    b, _ = rollout(7, (0.3, 0.1))
     np.testing.assert_array_equal(a, b)
-    assert rollout(8)[0].shape != a.shape or not np.array_equal(rollout(8)[0], a)
-    if "action_clipped" in info:
-        assert info["action_clipped"]
+    assert rollout(8, (0.3, 0.1))[0].shape != a.shape or not np.array_equal(
+        rollout(8, (0.3, 0.1))[0], a)
+    # An action outside the space is clipped to it, and the info says so.
+    _, infos = rollout(7, (5.0,))
+    assert infos[0].get("action_clipped") is True
+    _, infos = rollout(7, (0.3,))
+    assert "action_clipped" not in infos[0]
 
 
 def test_observation_carries_the_last_correction_and_the_target_offset(env):

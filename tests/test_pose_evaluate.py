@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ from drake_tacto.learning.pose.evaluate import (
     assert_no_leakage,
     distillation_windows,
     evaluate_model,
+    in_spans,
+    label_spans,
     load_runs,
     read_config,
     regression_metrics,
@@ -26,9 +29,16 @@ from drake_tacto.learning.pose.evaluate import (
     train_model,
     windows_for,
 )
-from drake_tacto.learning.pose.models import ModelSpec, TrainConfig, fit_model, load_model
+from drake_tacto.learning.pose.models import (
+    ModelSpec,
+    TrainConfig,
+    fit_model,
+    load_model,
+    sidecar_path,
+)
 from drake_tacto.learning.pose.report import summarize
 from drake_tacto.learning.pose.synthetic import write_synthetic_dataset
+from drake_tacto.learning.pose.windows import make_windows
 
 TINY = EvalConfig(
     windows=(5, 10),
@@ -205,6 +215,19 @@ def test_train_then_evaluate(dataset, tmp_path):
     assert len(report.history.train_loss) == 2
     result = evaluate_model(report.model_path, dataset, tmp_path / "eval")
     assert result.n_labels > 0 and len(result.per_run) == 4
+    # The sidecar lists the training labels: the unseen score is the last block's alone,
+    # the very labels train_model validated on.
+    windows = windows_for(load_runs(dataset, TINY), 10, TINY)
+    last = rolling_folds(windows, TINY.n_splits)[-1]
+    train, val = windows.select(last.train), windows.select(last.val)
+    assert result.trained_on == sorted({windows.run_names[k] for k in train.run_id})
+    spans = label_spans(train)
+    assert in_spans(train, spans).all() and not in_spans(val, spans).any()
+    every = make_windows(load_runs(dataset, EvalConfig()), 10)  # every label, as evaluate scores
+    unseen = ~in_spans(every, spans)
+    y_pred = load_model(report.model_path).predict(every.gather())
+    assert result.metrics_unseen == regression_metrics(every.y[unseen], y_pred[unseen])
+    assert 0 < unseen.sum() < len(every)
     for name in ("metrics.json", "predictions.csv", "predictions.png"):
         assert (tmp_path / "eval" / name).is_file()
 
@@ -228,6 +251,20 @@ def test_train_a_distilled_model_from_a_saved_teacher(dataset, tmp_path):
     with pytest.raises(ValueError, match="teacher .* reads 10 rows"):
         train_model(dataset, tmp_path / "s.safetensors", kind="lstm_distilled",
                     teacher_path=teacher.model_path, **{**kw, "window": 8})
+    # A teacher that saw this split's validation runs, or does not say what it saw, is refused.
+    sidecar = sidecar_path(teacher.model_path)
+    info = json.loads(sidecar.read_text())
+    last_run = load_runs(dataset, TINY)[-1].name  # holds the last block's validation labels
+    info["extra"]["train_spans_s"][last_run] = [0.0, 1e9]
+    sidecar.write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="trained on validation labels"):
+        train_model(dataset, tmp_path / "s.safetensors", kind="lstm_distilled",
+                    teacher_path=teacher.model_path, **kw)
+    del info["extra"]["train_spans_s"]
+    sidecar.write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="does not list the labels it was trained on"):
+        train_model(dataset, tmp_path / "s.safetensors", kind="lstm_distilled",
+                    teacher_path=teacher.model_path, **kw)
     assert not (tmp_path / "s.safetensors").exists()
 
 

@@ -37,7 +37,11 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     if args.model is not None:
         result = evaluate_model(args.model, args.dataset, args.out)
-        print(json.dumps(result.metrics, indent=2))
+        print(json.dumps({"all labels (training runs included)": result.metrics,
+                          "labels the model was not trained on": result.metrics_unseen},
+                         indent=2))
+        if result.trained_on is None:
+            print("(the model's sidecar does not list its training labels)")
         return 0
     result = run_window_sweep(args.dataset, args.out, profile=args.profile, device=args.device,
                               seed=args.seed)

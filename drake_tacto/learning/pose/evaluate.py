@@ -43,6 +43,7 @@ from sklearn.metrics import (
 from sklearn.model_selection import TimeSeriesSplit
 from tqdm.auto import tqdm
 
+from drake_tacto.io import read_json_mapping
 from drake_tacto.learning.pose import report
 from drake_tacto.learning.pose.align import AlignedRun, AlignmentConfig, align_files
 from drake_tacto.learning.pose.dataset import list_runs
@@ -59,6 +60,7 @@ from drake_tacto.learning.pose.models import (
     model_cost,
     resolve_device,
     save_model,
+    sidecar_path,
 )
 from drake_tacto.learning.pose.windows import WindowSet, make_windows
 
@@ -668,8 +670,22 @@ def train_model(
     windows = windows_for(runs, window, config)
     fold = rolling_folds(windows, config.n_splits)[-1]
     train, val = windows.select(fold.train), windows.select(fold.val)
+    spans = label_spans(train)
     if teacher_path is not None:
         teacher = load_model(teacher_path)
+        seen = read_json_mapping(sidecar_path(teacher_path)).get("extra", {}).get("train_spans_s")
+        if seen is None:
+            raise ValueError(
+                f"teacher {teacher_path}: its sidecar does not list the labels it was trained "
+                f"on (extra.train_spans_s), so it may have seen the validation runs; train it "
+                f"with this version's `pose train`"
+            )
+        leaked = sorted({val.run_names[r] for r in np.unique(val.run_id[in_spans(val, seen)])})
+        if leaked:
+            raise ValueError(
+                f"teacher {teacher_path} was trained on validation labels of run(s) {leaked} "
+                f"of this split; train it on the same dataset, profile and run order"
+            )
         if (teacher.spec.window, teacher.spec.n_features) != (window, windows.n_features) or (
             teacher.feature_names and teacher.feature_names != windows.feature_names
         ):
@@ -688,19 +704,45 @@ def train_model(
         Path(dataset_dir), runs, profile=profile, device=device, seed=seed, metrics=metrics,
         best_epoch=history.best_epoch, config=config.to_dict(),
         teacher=None if teacher_path is None else str(teacher_path),
+        train_spans_s=spans,
     )  # fmt: skip
     path = save_model(model_path, model.to("cpu"), extra=extra)
     return TrainReport(path, metrics, history, len(train), len(val))
 
 
+def label_spans(windows: WindowSet) -> dict[str, list[float]]:
+    """Per run, the first and last label time [s] of ``windows`` (a model's training set;
+    a rolling split's training labels are contiguous within each run)."""
+    return {
+        windows.run_names[r]: [float(windows.label_t_s[windows.run_id == r].min()),
+                               float(windows.label_t_s[windows.run_id == r].max())]
+        for r in np.unique(windows.run_id)
+    }  # fmt: skip
+
+
+def in_spans(windows: WindowSet, spans: dict[str, list[float]]) -> np.ndarray:
+    """Which labels of ``windows`` lie within the :func:`label_spans` ``spans``."""
+    names = np.asarray(windows.run_names)[windows.run_id]
+    inside = np.zeros(len(windows), dtype=bool)
+    for name, (t0, t1) in spans.items():
+        inside |= (names == name) & (windows.label_t_s >= t0) & (windows.label_t_s <= t1)
+    return inside
+
+
 @dataclass
 class EvaluationResult:
-    """Scores of a saved model on a dataset: overall and per run."""
+    """Scores of a saved model on a dataset: over every label (training runs included),
+    over the runs it was not trained on (``None`` when its sidecar does not say), per run."""
 
     metrics: dict[str, float]
     per_run: dict[str, dict[str, float]]
     n_labels: int
     files: list[Path] = field(default_factory=list)
+    metrics_unseen: dict[str, float] | None = None
+    """Scores on the labels outside the model's training spans (its sidecar's
+    ``train_spans_s``); None when the sidecar does not say."""
+    trained_on: list[str] | None = None
+    """Runs with training labels."""
 
 
 def evaluate_model(
@@ -711,8 +753,10 @@ def evaluate_model(
     config: EvalConfig | None = None,
 ) -> EvaluationResult:
     """Score a saved model on every label of a dataset (alignment and run order from
-    ``config``). With ``out_dir``: ``metrics.json``, ``predictions.csv``, ``predictions.png``."""
+    ``config``), and apart on the labels it was not trained on (outside the training spans
+    its sidecar lists). With ``out_dir``: ``metrics.json``, ``predictions.csv``, ``predictions.png``."""
     model = load_model(model_path)
+    spans = read_json_mapping(sidecar_path(model_path)).get("extra", {}).get("train_spans_s")
     config = config or EvalConfig()
     runs = load_runs(dataset_dir, dataclasses.replace(config, max_runs=None))
     windows = make_windows(runs, model.spec.window)
@@ -727,11 +771,18 @@ def evaluate_model(
         for k, name in enumerate(windows.run_names)
         if (windows.run_id == k).sum() > 1
     }
-    result = EvaluationResult(regression_metrics(windows.y, y_pred), per_run, len(windows))
+    unseen = trained_on = None
+    if spans is not None:
+        mask = ~in_spans(windows, spans)
+        unseen = regression_metrics(windows.y[mask], y_pred[mask]) if mask.sum() > 1 else None
+        trained_on = sorted(spans)
+    result = EvaluationResult(regression_metrics(windows.y, y_pred), per_run, len(windows),
+                              metrics_unseen=unseen, trained_on=trained_on)
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        summary = {"model": str(model_path), "metrics": result.metrics, "per_run": per_run}
+        summary = {"model": str(model_path), "metrics_all_labels": result.metrics,
+                   "metrics_unseen_runs": unseen, "trained_on": trained_on, "per_run": per_run}
         result.files = [
             report.write_json(out_dir / "metrics.json", summary),
             report.write_predictions_csv(out_dir / "predictions.csv", windows, y_pred),
