@@ -33,7 +33,14 @@ from drake_tacto.learning.extract_pretrain import (
     pretrain,
     save_pretrained,
 )
-from drake_tacto.learning.extract_train import EpisodeTracker, make_train_env, pretraining_pegs
+from drake_tacto.learning.extract_train import (
+    EpisodeTracker,
+    ExperimentProfile,
+    make_train_env,
+    pretraining_pegs,
+    read_results,
+    run_experiment,
+)
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
@@ -353,3 +360,29 @@ def test_profile_grid_runs_seed_by_seed_and_honours_condition_seeds():
                         ("curved", "none", 0), ("curved", "other", 0),
                         ("vertical", "none", 1), ("curved", "none", 1)]
     assert len(PROFILES["compact"].grid()) == 3 * 5 * 3
+
+
+def test_a_grid_resumes_only_with_its_own_settings_and_survives_a_cut_line(tmp_path):
+    demos = [save_demo(synthetic_demo(seed=s), tmp_path / f"v_{s}.npz") for s in range(2)]
+    profile = ExperimentProfile(pegs=("vertical",), conditions=("none",), seeds=(0,),
+                                max_episodes=1)
+    out = tmp_path / "grid"
+    out.mkdir()
+    done = {"peg": "vertical", "condition": "none", "seed": 0, "episodes_to_success": 1}
+    # A finished run, then a row cut short by a crash in the middle of its write.
+    (out / "results.jsonl").write_text(json.dumps(done) + "\n" + '{"peg": "vert')
+    with pytest.warns(UserWarning, match="line 2 is cut short"):
+        rows = run_experiment(profile, demos, out, progress=False)  # nothing left to run
+    assert rows == [done]
+    assert (out / "results.jsonl").read_text() == json.dumps(done) + "\n"
+    assert json.loads((out / "grid.json").read_text())["n_demos"] == 2
+    other = ExperimentProfile(pegs=("vertical",), conditions=("none",), seeds=(0,),
+                              max_episodes=5)
+    with pytest.raises(ValueError, match=r"grid\.json: key 'profile' differs"):
+        run_experiment(other, demos, out, progress=False)
+    with pytest.raises(ValueError, match=r"grid\.json: key 'demos_sha256' differs"):
+        run_experiment(profile, demos[:1] + [save_demo(synthetic_demo(seed=5), tmp_path / "v_1.npz")],
+                       out, progress=False)
+    (out / "results.jsonl").write_text(json.dumps(done) + "\n{broken\n" + json.dumps(done) + "\n")
+    with pytest.raises(ValueError, match=r"results\.jsonl: line 2 is not valid JSON"):
+        read_results(out / "results.jsonl")

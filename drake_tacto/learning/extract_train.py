@@ -25,10 +25,13 @@ that reaches ``max_episodes`` without success is censored at that budget (``cens
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 import time
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +44,7 @@ from drake_tacto.envs.extract import (
     PegExtractionTask,
     make_peg_extraction_env,
 )
-from drake_tacto.io import atomic_write
+from drake_tacto.io import atomic_write, read_json_mapping, write_atomically
 from drake_tacto.learning.extract_demos import Demonstration, load_demos
 from drake_tacto.learning.extract_pegs import PEG_NAMES
 from drake_tacto.learning.extract_pretrain import (
@@ -284,8 +287,11 @@ def run_experiment(profile: ExperimentProfile, demo_paths: list[Path], out_dir: 
     torch.set_num_threads(1)  # tiny networks: one thread is fastest and shares the CPU
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    check_grid_provenance(out / "grid.json", grid_provenance(profile, demo_paths))
     results = out / "results.jsonl"
     rows = read_results(results)
+    if results.is_file() and results.stat().st_size and not results.read_text().endswith("\n"):
+        write_atomically(results, "".join(json.dumps(r) + "\n" for r in rows))  # drop a cut line
     done = {(r["peg"], r["condition"], r["seed"]) for r in rows}
     demos = load_demos(demo_paths)
     for peg, cond, seed in tqdm(profile.grid(), desc="runs", disable=not progress):
@@ -294,9 +300,33 @@ def run_experiment(profile: ExperimentProfile, demo_paths: list[Path], out_dir: 
         row = run_one(peg, cond, seed, demos, max_episodes=profile.max_episodes,
                       pretrain_config=profile.pretrain)
         rows.append(row)
-        with results.open("a") as f:
+        with results.open("a") as f:  # one line per finished run, on disk before the next
             f.write(json.dumps(row) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
     return rows
+
+
+def grid_provenance(profile: ExperimentProfile, demo_paths: list[Path]) -> dict[str, Any]:
+    """What a grid's rows depend on: the profile and the demonstrations' bytes (SHA-256)."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(p) for p in demo_paths):
+        digest.update(path.name.encode() + b"\0" + path.read_bytes())
+    return {"profile": json.loads(json.dumps(asdict(profile))), "demos_sha256": digest.hexdigest(),
+            "n_demos": len(demo_paths)}
+
+
+def check_grid_provenance(path: Path, provenance: dict[str, Any]) -> None:
+    """Write ``provenance`` beside a new grid, or refuse to resume one made otherwise."""
+    if not path.is_file():
+        write_atomically(path, json.dumps(provenance, indent=1))
+        return
+    stored = read_json_mapping(path)
+    for key in sorted(set(stored) | set(provenance)):
+        if stored.get(key) != provenance.get(key):
+            raise ValueError(f"{path}: key {key!r} differs from this run's ({stored.get(key)!r} "
+                             f"against {provenance.get(key)!r}); resume with the same profile "
+                             f"and demonstrations, or use another --out")
 
 
 def read_results(path: str | Path) -> list[dict[str, Any]]:
@@ -304,7 +334,21 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    text = path.read_text()
+    lines = text.splitlines()
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as err:
+            if i == len(lines) - 1 and not text.endswith("\n"):
+                warnings.warn(f"{path}: line {i + 1} is cut short (an interrupted write); "
+                              f"its run will be run again", stacklevel=2)
+                break
+            raise ValueError(f"{path}: line {i + 1} is not valid JSON ({err})") from None
+    return rows
 
 
 def summary_table(rows: list[dict[str, Any]]) -> str:
