@@ -135,7 +135,9 @@ def test_filtered_orientation_matches_module_orientation_in_held_grasp(held_gras
 
 
 def test_imu_filter_tilt_matches_in_held_grasp():
-    s = scenario("arm_cuboid", noise_free=True)
+    # With every noise, bias and offset of the default sensor model: the tilt needs no
+    # calibration (the heading would: the magnetometers' hard iron is not calibrated out).
+    s = scenario("arm_cuboid", noise_free=False)
     diagram, scene, sim = run(s, 3.0, log=False)
     ctx = sim.get_context()
     pc = scene.plant_context(sim.get_mutable_context())
