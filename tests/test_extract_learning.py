@@ -321,7 +321,7 @@ def test_training_writes_checkpoints_and_resumes(tmp_path):
     obs = model.observation_space.sample()
     np.testing.assert_allclose(back.q_net(back.q_net.obs_to_tensor(obs)[0]).detach().numpy(),
                                model.q_net(model.q_net.obs_to_tensor(obs)[0]).detach().numpy())
-    resumed, _ = train("vertical", pretrained=None, total_timesteps=12, seed=0,
+    resumed, _ = train("vertical", pretrained=None, total_timesteps=36, seed=0,
                        out_dir=tmp_path, resume=True, checkpoint_every=12, progress=False)
     assert resumed.num_timesteps == 36 and resumed.replay_buffer.size() > 24  # buffer kept
     with pytest.raises(FileNotFoundError, match="no checkpoint"):

@@ -41,9 +41,18 @@ def test_short_ppo_run_and_resume(run_dir):
     sidecar = json.loads((run_dir / "checkpoints" / "ppo_8_steps.json").read_text())
     cfg = TrainConfig(total_timesteps=12, n_envs=1, n_steps=4, batch_size=4, n_epochs=1,
                       checkpoint_every=4)
+    with pytest.raises(ValueError, match=r"train_config\.json: key 'learning_rate' was"):
+        train(TrainConfig(total_timesteps=12, n_envs=1, n_steps=4, batch_size=4, n_epochs=1,
+                          checkpoint_every=4, learning_rate=0.1), run_dir)
+    # Episodes logged after the checkpoint (lost in a crash) are dropped: they run again.
+    episodes = run_dir / "episodes.csv"
+    header, *rows = episodes.read_text().splitlines()
+    episodes.write_text("\n".join([header, *rows, "99,0,0.0,1,0,after the checkpoint"]) + "\n")
     summary = train(cfg, run_dir)  # resumes from ppo_8_steps.zip
     assert summary["resumed_from"].endswith("ppo_8_steps.zip")
     assert summary["attempts"] == 12
+    steps = [int(line.split(",")[0]) for line in episodes.read_text().splitlines()[1:]]
+    assert 99 not in steps and steps == sorted(steps)
     assert summary["wall_time_total_s"] >= sidecar["wall_time_total_s"] + summary["wall_time_s"] - 0.2
 
 

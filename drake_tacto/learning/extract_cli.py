@@ -143,7 +143,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t = sub.add_parser("train", help="DQN on PegExtraction-v0, or the pretraining experiment")
     t.add_argument("--peg", choices=PEG_NAMES, default="vertical")
     t.add_argument("--pretrained", type=Path, default=None)
-    t.add_argument("--steps", type=int, default=4000, help="environment steps")
+    t.add_argument("--steps", type=int, default=4000,
+                   help="environment steps in all (a --resume continues up to this total)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
     t.add_argument("--experiment", choices=["thesis", "reduced", "compact", "smoke"], default=None)

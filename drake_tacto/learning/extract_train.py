@@ -169,9 +169,11 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
           out_dir: str | Path, resume: bool = False, checkpoint_every: int = 500,
           orientation_deg: float = 0.0, progress: bool = True,
           settings: DQNSettings | None = None) -> tuple[Any, EpisodeTracker]:
-    """Train a DQN; checkpoints (model and replay buffer) and TensorBoard logs in ``out_dir``.
+    """Train a DQN to ``total_timesteps`` environment steps; checkpoints (model and replay
+    buffer) and TensorBoard logs in ``out_dir``.
 
-    ``resume`` continues from the newest checkpoint in ``out_dir/checkpoints``.
+    ``resume`` continues from the newest checkpoint in ``out_dir/checkpoints`` up to the
+    same total (as ``grasp train`` does); a total already reached trains nothing more.
     """
     out = Path(out_dir)
     ckpt_dir = out / "checkpoints"
@@ -189,10 +191,12 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
     if model is None:
         model = make_dqn(env, pretrained=pretrained, total_timesteps=total_timesteps, seed=seed,
                          settings=settings, tensorboard_log=str(out / "tb"))
-    tracker = EpisodeTracker(total_timesteps=total_timesteps, progress=progress)
+    remaining = total_timesteps - (model.num_timesteps if resume else 0)
+    tracker = EpisodeTracker(total_timesteps=max(remaining, 0), progress=progress)
     ckpt = SafeCheckpoints(checkpoint_every, ckpt_dir)
-    model.learn(total_timesteps=total_timesteps, callback=[tracker, ckpt],
-                reset_num_timesteps=not resume, tb_log_name="dqn")
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, callback=[tracker, ckpt],
+                    reset_num_timesteps=not resume, tb_log_name="dqn")
     save_sb3(model, out / "dqn_final.zip")
     return model, tracker
 

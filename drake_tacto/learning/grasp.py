@@ -25,6 +25,7 @@ Loading (:func:`load_model`) validates the file and the spaces and raises
 from __future__ import annotations
 
 import csv
+import io
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -34,7 +35,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drake_tacto.io import atomic_write, write_atomically
+from drake_tacto.io import atomic_write, read_json_mapping, write_atomically
 from drake_tacto.learning.sb3_io import CheckpointError, load_sb3, save_sb3
 
 __all__ = ["CheckpointError", "TrainConfig", "load_model", "train"]
@@ -167,6 +168,14 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
         def _on_training_start(self) -> None:
             self.path = out_dir / "episodes.csv"
             new = not self.path.exists()
+            if not new:  # resumed: drop the episodes after the checkpoint, they run again
+                with self.path.open(newline="") as f:
+                    rows = list(csv.reader(f))
+                kept = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= self.model.num_timesteps]
+                if len(kept) < len(rows):
+                    text = io.StringIO()
+                    csv.writer(text).writerows(kept)
+                    write_atomically(self.path, text.getvalue())
             self.file = self.path.open("a", newline="")
             self.writer = csv.writer(self.file)
             if new:
@@ -221,6 +230,22 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
     return [Progress(), Episodes(), Checkpoints()]
 
 
+_RESUME_MAY_CHANGE = ("total_timesteps", "checkpoint_every", "device")
+
+
+def _check_resumed_config(path: Path, cfg: TrainConfig, *, resumed: bool) -> None:
+    """A resumed run keeps the settings it started with (the checkpoint carries them);
+    only its length, checkpoint period and device may change."""
+    if not resumed or not path.is_file():
+        return
+    stored, now = read_json_mapping(path), json.loads(json.dumps(asdict(cfg)))
+    for key in sorted(set(stored) | set(now)):
+        if key not in _RESUME_MAY_CHANGE and stored.get(key) != now.get(key):
+            raise ValueError(f"{path}: key {key!r} was {stored.get(key)!r} when this run "
+                             f"started, now {now.get(key)!r}; resume with the same settings "
+                             f"or train into another --out")
+
+
 def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict[str, Any]:
     """Trains (or resumes) PPO on the grasp env; returns the summary (also saved as JSON)."""
     import torch
@@ -249,6 +274,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict
                                "log_std_init": cfg.log_std_init},
                 tensorboard_log=str(out_dir / "tensorboard"), device=cfg.device, verbose=0)
             env.seed(cfg.seed)  # PPO(seed=...) seeds too; explicit for the record
+        _check_resumed_config(out_dir / "train_config.json", cfg, resumed=checkpoint is not None)
         write_atomically(out_dir / "train_config.json", json.dumps(asdict(cfg), indent=2))
         remaining = cfg.total_timesteps - model.num_timesteps
         t0, steps0 = time.perf_counter(), model.num_timesteps
