@@ -449,6 +449,7 @@ class MadgwickFilter(LeafSystem):
         gain: float = 0.1,
         use_magnetometer: bool = False,
         gyro_bias_rad_s: np.ndarray | None = None,
+        start_time_s: float = 0.0,
         name: str = "madgwick_filter",
     ) -> MadgwickFilter:
         """Add a filter fed by ``marg_samples_port`` (its size is checked) and return it."""
@@ -462,7 +463,7 @@ class MadgwickFilter(LeafSystem):
         dut = builder.AddSystem(MadgwickFilter(
             n_modules=n_modules, max_samples=max_samples, gain=gain,
             use_magnetometer=use_magnetometer, update_period_s=update_period_s,
-            gyro_bias_rad_s=gyro_bias_rad_s))
+            gyro_bias_rad_s=gyro_bias_rad_s, start_time_s=start_time_s))
         dut.set_name(name)
         builder.Connect(marg_samples_port, dut.get_marg_samples_input_port())
         return dut
