@@ -7,6 +7,9 @@ Starting state
     The peg sits in its hole; the arm holds its head between the two modules (jaws
     ``squeeze_m`` past contact, about 2.7 N of grip, held by friction only); the scene runs
     ``settle_s`` so that the grip and the sensors settle before the first observation.
+    Each reset draws, from the env's ``np_random``, the modules' sensor seed (noise, clocks,
+    calibration) and an error of up to ``grasp_jitter_m`` (1 mm) in the grasp point along
+    the jaw faces and in height: a seeded reset repeats its episode, no two seeds share one.
 
 Hole placement (``orientation_deg`` φ, the thesis' 0°, 45°, 90°, 135°)
     vertical, slanted: the hole stays ``PegSpec.hole_x_m`` in front of the base and turns by
