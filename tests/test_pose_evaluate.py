@@ -19,7 +19,9 @@ from drake_tacto.learning.pose.evaluate import (
     assert_no_leakage,
     distillation_windows,
     evaluate_model,
+    fit_selected,
     in_spans,
+    inner_split,
     label_spans,
     load_runs,
     read_config,
@@ -288,3 +290,28 @@ def test_cli_refuses_a_distilled_model_without_its_profile(dataset, tmp_path, ca
     assert main([*args, "--profile", "cpu"]) == 2  # no --teacher
     assert "teacher model is needed" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_inner_epoch_selection_never_looks_at_the_validation_block(dataset):
+    config = dataclasses.replace(TINY, epoch_selection="inner", iterations=1,
+                                 train=TrainConfig(epochs=4, batch_size=64))
+    windows = windows_for(load_runs(dataset, config), 10, config)
+    fold = rolling_folds(windows, config.n_splits)[1]
+    train, val = windows.select(fold.train), windows.select(fold.val)
+    inner_train, inner_val = inner_split(train, config.inner_fraction)
+    assert_disjoint_rows(inner_train, inner_val)
+    assert inner_val.end_row.min() > inner_train.end_row.max()
+    assert len(inner_val) == round(config.inner_fraction * len(train))
+    spec = config.spec("gru", windows.n_features, 10)
+    model, history = fit_selected(spec, train, val, config=config.train, eval_config=config,
+                                  device="cpu", seed=3)
+    # The epoch comes from the inner block; the model is a fresh fit on all training
+    # windows for that many epochs: any validation block gives the same model.
+    _, inner = fit_model(spec, inner_train, inner_val, config=config.train, device="cpu", seed=3)
+    assert history.best_epoch == inner.best_epoch
+    assert len(history.train_loss) == inner.best_epoch + 1
+    other, _ = fit_selected(spec, train, val.select(np.arange(5)), config=config.train,
+                            eval_config=config, device="cpu", seed=3)
+    np.testing.assert_array_equal(model.predict(val.gather()), other.predict(val.gather()))
+    with pytest.raises(ValueError, match="epoch_selection"):
+        dataclasses.replace(TINY, epoch_selection="test")

@@ -95,6 +95,13 @@ class EvalConfig:
         distill_recurrent, distill_dense: its sizes.
         teacher: the compared kind whose fold models label its windows.
         distill_stride: rows between the ends of its training windows.
+        epoch_selection: ``"validation"`` (the thesis: each network keeps its epoch with
+            the lowest loss on the validation block it is then scored on, an optimistic
+            score) or ``"inner"`` (the epoch is chosen on the last ``inner_fraction`` of
+            the fold's training windows, the network is then trained again on all of them
+            for that many epochs, and the validation block is only scored: about 1.8x
+            the training time).
+        inner_fraction: share of the training windows that ``"inner"`` selects on.
     """
 
     windows: tuple[int, ...] = tuple(range(5, 61, 5))
@@ -120,8 +127,15 @@ class EvalConfig:
     distill_dense: tuple[int, ...] = (16, 8, 4)
     teacher: str = "lstm"
     distill_stride: int = 2
+    epoch_selection: str = "validation"
+    inner_fraction: float = 0.2
 
     def __post_init__(self) -> None:
+        if self.epoch_selection not in ("validation", "inner"):
+            raise ValueError(f"epoch_selection must be 'validation' or 'inner', got "
+                             f"{self.epoch_selection!r}")
+        if not 0 < self.inner_fraction < 1:
+            raise ValueError(f"inner_fraction must be in (0, 1), got {self.inner_fraction}")
         if not self.ridge_alphas or min(self.ridge_alphas) <= 0:
             raise ValueError(f"ridge_alphas must be positive penalties, got {self.ridge_alphas}")
         if self.distill_kind is None:
@@ -435,7 +449,8 @@ def cross_validate(
             )  # fmt: skip
             best = None
             for candidate in candidates:
-                model, history = fit_model(
+                fitter = fit_selected if candidate.kind in RECURRENT_KINDS else fit_model
+                model, history = fitter(
                     candidate,
                     train,
                     val,
@@ -443,6 +458,7 @@ def cross_validate(
                     device=device,
                     seed=fit_seed,
                     progress=progress,
+                    **({"eval_config": config} if fitter is fit_selected else {}),
                 )
                 y_pred = model.predict(val.gather())
                 mae = float(np.mean(np.abs(y_pred - val.y)))
@@ -475,6 +491,52 @@ def cross_validate(
     bar.close()
     assert final is not None and final_fit is not None
     return CVResult(fits, final, final_fit, models)
+
+
+def inner_split(train: WindowSet, fraction: float) -> tuple[WindowSet, WindowSet]:
+    """The last ``fraction`` of ``train``'s windows in time (the inner validation block)
+    and the windows before it that share no sample row with it."""
+    order = np.argsort(train.end_row, kind="stable")
+    n_val = max(1, round(fraction * len(train)))
+    inner_val = order[-n_val:]
+    first_row = train.start_row[inner_val].min()
+    inner_train = order[:-n_val][train.end_row[order[:-n_val]] < first_row]
+    if not len(inner_train):
+        raise ValueError("no training window is left before the inner validation block")
+    return train.select(np.sort(inner_train)), train.select(np.sort(inner_val))
+
+
+def fit_selected(
+    spec: ModelSpec,
+    train: WindowSet,
+    val: WindowSet,
+    *,
+    config: TrainConfig,
+    eval_config: EvalConfig,
+    device: str = "auto",
+    seed: int = 0,
+    progress: bool = False,
+) -> tuple[YawModel, TrainHistory]:
+    """:func:`fit_model` with the epoch chosen as ``eval_config.epoch_selection`` says.
+
+    ``"inner"``: fit on :func:`inner_split`'s earlier windows, take the epoch with the
+    lowest inner-validation MAE, then fit on all of ``train`` for that many epochs and keep
+    the last; ``val`` is not used. The history is the final fit's training curve with the
+    inner fit's validation curve (up to the chosen epoch).
+    """
+    if eval_config.epoch_selection == "validation":
+        return fit_model(spec, train, val, config=config, device=device, seed=seed,
+                         progress=progress)
+    inner_train, inner_val = inner_split(train, eval_config.inner_fraction)
+    _, inner = fit_model(spec, inner_train, inner_val, config=config, device=device, seed=seed,
+                         progress=progress)
+    epochs = inner.best_epoch + 1
+    model, history = fit_model(spec, train, None, config=dataclasses.replace(config, epochs=epochs),
+                               device=device, seed=seed, progress=progress)
+    history.val_loss = list(inner.val_loss[:epochs])
+    history.best_epoch = inner.best_epoch
+    history.seconds += inner.seconds
+    return model, history
 
 
 # --------------------------------------------------------------------------- sweep
@@ -696,9 +758,11 @@ def train_model(
             )
         train = distillation_windows(windows, fold.train, teacher, config.distill_stride)
     spec = config.spec(kind, windows.n_features, window)
-    model, history = fit_model(
-        spec, train, val, config=config.train, device=device, seed=seed, progress=progress
-    )
+    if spec.kind in RECURRENT_KINDS:
+        model, history = fit_selected(spec, train, val, config=config.train, eval_config=config,
+                                      device=device, seed=seed, progress=progress)
+    else:
+        model, history = fit_model(spec, train, val, config=config.train, device=device, seed=seed)
     metrics = regression_metrics(val.y, model.predict(val.gather()))
     extra = _provenance(
         Path(dataset_dir), runs, profile=profile, device=device, seed=seed, metrics=metrics,
