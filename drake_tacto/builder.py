@@ -238,8 +238,11 @@ def _add_filters(builder: DiagramBuilder, scenario: Scenario, bank: TactileSenso
     filters = builder.AddNamedSystem("madgwick", MadgwickFilter(
         n_modules=n, max_samples=bank.marg_layout.max_samples,
         gain=scenario.madgwick.gain, use_magnetometer=scenario.madgwick.use_magnetometer,
-        update_period_s=bank.update_period_s, start_time_s=scenario.madgwick.start_time_s))
+        update_period_s=bank.update_period_s, start_time_s=scenario.madgwick.start_time_s,
+        calibration_input=scenario.madgwick.calibrated))
     builder.Connect(bank.GetOutputPort("marg_samples"), filters.GetInputPort("marg_samples"))
+    if scenario.madgwick.calibrated:
+        builder.Connect(bank.GetOutputPort("calibration"), filters.GetInputPort("calibration"))
     export_out(filters.GetOutputPort("q_WC"), "q_WC")
     export_out(filters.GetOutputPort("delta_q"), "delta_q")
     demux = builder.AddNamedSystem("madgwick.per_module", Demultiplexer(4 * n, 4))

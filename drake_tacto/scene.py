@@ -88,6 +88,10 @@ class MadgwickConfig:
     start_time_s: float = 0.1
     """The filters start (initialise from the accelerometer, and magnetometer) at this time
     [s], once the scene has settled; earlier samples are ignored."""
+    calibrated: bool = False
+    """Subtract each module's gyroscope bias and hard-iron offset, as a calibrated device
+    does (the tactile bank's ``calibration`` output); false (every experiment's setting)
+    filters the raw streams."""
 
 
 @dataclass

@@ -297,12 +297,12 @@ def test_bad_blocks_raise_value_error():
     layout = BlockLayout(n, m, len(MARG_CHANNELS))
     with pytest.raises(ValueError, match="MARG sample block has length"):
         madgwick_block_update(np.zeros(layout.size - 1), n, m, q, q_prev, t_last,
-                              initialised, GAIN, False, bias)
+                              initialised, GAIN, False, bias, bias)
     too_many = layout.empty()
     too_many[1] = m + 1
     with pytest.raises(ValueError, match="outside 0..max_samples"):
         madgwick_block_update(too_many, n, m, q, q_prev, t_last, initialised, GAIN, False,
-                              bias)
+                              bias, bias)
     builder = DiagramBuilder()
     source = builder.AddSystem(ConstantVectorSource(np.zeros(layout.size + 10)))
     with pytest.raises(ValueError, match=f"needs {layout.size}"):

@@ -134,6 +134,28 @@ def test_filtered_orientation_matches_module_orientation_in_held_grasp(held_gras
         assert _angle_deg(R_WE.inverse() @ R_WC, R_EC) < 2.0
 
 
+def test_calibrated_marg_filter_matches_the_noisy_module_orientation_in_held_grasp():
+    """With every noise, bias and offset on: calibrated (gyro bias and hard iron out), the
+    MARG filter tracks the chip within 2°; raw, the hard iron turns its heading away."""
+    errors = {}
+    for calibrated in (True, False):
+        s = scenario("arm_cuboid", noise_free=False)
+        s.madgwick.use_magnetometer, s.madgwick.calibrated = True, calibrated
+        diagram, scene, sim = run(s, 3.0, log=False)
+        ctx, pc = sim.get_context(), scene.plant_context(sim.get_mutable_context())
+        B = np.asarray(s.tactile.marg.earth_field_W_gauss)
+        R_WE = RotationMatrix.MakeZRotation(np.arctan2(B[1], B[0]))
+        errors[calibrated] = []
+        for mod in scene.modules:
+            R_WC = scene.plant.EvalBodyPoseInWorld(
+                pc, scene.plant.GetBodyByName("skin", mod.instance)).rotation()
+            q = diagram.GetOutputPort(f"{mod.name}.q_WC").Eval(ctx)
+            errors[calibrated].append(
+                _angle_deg(R_WE.inverse() @ R_WC, RotationMatrix(Quaternion(q / np.linalg.norm(q)))))
+    assert max(errors[True]) < 2.0, errors
+    assert max(errors[False]) > 2 * max(errors[True]), errors
+
+
 def test_imu_filter_tilt_matches_in_held_grasp():
     # With every noise, bias and offset of the default sensor model: the tilt needs no
     # calibration (the heading would: the magnetometers' hard iron is not calibrated out).

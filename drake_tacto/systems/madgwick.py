@@ -215,6 +215,7 @@ def madgwick_block_update(
     gain: float,
     use_magnetometer: bool,
     gyro_bias: np.ndarray,
+    mag_offset: np.ndarray,
 ) -> int:
     """Filter every valid sample of a flat MARG sample block, in place; returns samples used.
 
@@ -222,7 +223,8 @@ def madgwick_block_update(
     updated in place: ``q`` (n_modules, 4) q_WC; ``q_prev`` (n_modules, 4), set to q
     before the block (or to the initial q of a module initialised in it); ``t_last``
     (n_modules,) timestamp [s] of the last sample used; ``initialised`` (n_modules,)
-    0.0/1.0. ``gyro_bias`` (n_modules, 3) [rad/s] is subtracted from the gyroscope.
+    0.0/1.0. ``gyro_bias`` (n_modules, 3) [rad/s] is subtracted from the gyroscope,
+    ``mag_offset`` (n_modules, 3) [gauss] (hard iron) from the magnetometer.
 
     dt is the difference of consecutive timestamps (channel 0), across blocks through
     ``t_last``. A module's first sample only initialises q (:func:`initial_quaternion`);
@@ -236,9 +238,10 @@ def madgwick_block_update(
     if (q.shape[0] != n_modules or q.shape[1] != 4 or q_prev.shape[0] != n_modules
             or q_prev.shape[1] != 4 or t_last.shape[0] != n_modules
             or initialised.shape[0] != n_modules or gyro_bias.shape[0] != n_modules
-            or gyro_bias.shape[1] != 3):
+            or gyro_bias.shape[1] != 3 or mag_offset.shape[0] != n_modules
+            or mag_offset.shape[1] != 3):
         raise ValueError("state arrays must be q, q_prev (n_modules, 4), t_last, "
-                         "initialised (n_modules,), gyro_bias (n_modules, 3)")
+                         "initialised (n_modules,), gyro_bias, mag_offset (n_modules, 3)")
     used = 0
     for k in range(n_modules):
         qw, qx, qy, qz = q[k, 0], q[k, 1], q[k, 2], q[k, 3]
@@ -255,7 +258,9 @@ def madgwick_block_update(
             gx = block[i + 4] - gyro_bias[k, 0]
             gy = block[i + 5] - gyro_bias[k, 1]
             gz = block[i + 6] - gyro_bias[k, 2]
-            mx, my, mz = block[i + 7], block[i + 8], block[i + 9]
+            mx = block[i + 7] - mag_offset[k, 0]
+            my = block[i + 8] - mag_offset[k, 1]
+            mz = block[i + 9] - mag_offset[k, 2]
             if initialised[k] == 0.0:
                 if not t >= t_last[k]:  # before the filter's start time
                     continue
@@ -356,12 +361,17 @@ class MadgwickFilter(LeafSystem):
         name: MadgwickFilter
         input_ports:
         - marg_samples
+        - calibration (optional)
         output_ports:
         - q_WC
         - delta_q
 
     - ``marg_samples``: a :class:`BlockLayout` (n_modules, max_samples, 10) block with the
       ``MARG_CHANNELS`` t_s [s], acc [m/s²], gyro [rad/s], mag [gauss], in chip frame C.
+    - ``calibration`` (6 n_modules, only with ``calibration_input``): per module, the
+      gyroscope bias [rad/s] (3) and the magnetometer's hard-iron offset [gauss] (3) to
+      subtract, e.g. :class:`~drake_tacto.systems.tactile.TactileSensorBank`'s
+      ``calibration`` output (a calibrated device's constants).
     - ``q_WC`` (4 n_modules): each module's orientation of C in the filter's Earth frame
       W (z up, x magnetic north; see the module docstring), w-x-y-z; identity until the
       module's first sample.
@@ -394,6 +404,8 @@ class MadgwickFilter(LeafSystem):
         start_time_s: samples before this time [s] are ignored; the first one at or after
             it initialises the quaternion (lets the rig settle, as the real pipeline's
             start-up pause did).
+        calibration_input: declare the ``calibration`` input port (added to
+            ``gyro_bias_rad_s``).
     """
 
     def __init__(
@@ -406,6 +418,7 @@ class MadgwickFilter(LeafSystem):
         update_period_s: float,
         gyro_bias_rad_s: np.ndarray | None = None,
         start_time_s: float = 0.0,
+        calibration_input: bool = False,
     ) -> None:
         super().__init__()
         if int(n_modules) < 1 or int(max_samples) < 1:
@@ -426,6 +439,9 @@ class MadgwickFilter(LeafSystem):
         self._gyro_bias = np.array(np.broadcast_to(bias, (n, 3)), dtype=float, order="C")
 
         self._marg_port = self.DeclareVectorInputPort("marg_samples", self._layout.size)
+        self._calibration_port = (self.DeclareVectorInputPort("calibration", 6 * n)
+                                  if calibration_input else None)
+        self._no_offset = np.zeros((n, 3))
         identity = np.tile([1.0, 0.0, 0.0, 0.0], n)
         self._q_index = self.DeclareDiscreteState(identity)
         self._q_prev_index = self.DeclareDiscreteState(identity)
@@ -488,13 +504,18 @@ class MadgwickFilter(LeafSystem):
     def _update(self, context: Context, discrete_state: DiscreteValues) -> None:
         # discrete_state arrives pre-initialised with the current state values.
         n, m = self._layout.n_modules, self._layout.max_samples
+        bias, offset = self._gyro_bias, self._no_offset
+        if self._calibration_port is not None:
+            calibration = self._calibration_port.Eval(context).reshape(n, 6)
+            bias = np.ascontiguousarray(bias + calibration[:, :3])
+            offset = np.ascontiguousarray(calibration[:, 3:])
         madgwick_block_update(
             self._marg_port.Eval(context), n, m,
             discrete_state.get_mutable_value(self._q_index).reshape(n, 4),
             discrete_state.get_mutable_value(self._q_prev_index).reshape(n, 4),
             discrete_state.get_mutable_value(self._t_last_index),
             discrete_state.get_mutable_value(self._initialised_index),
-            self._gain, self._use_magnetometer, self._gyro_bias)
+            self._gain, self._use_magnetometer, bias, offset)
 
     def _calc_delta_q(self, context: Context, output: BasicVector) -> None:
         _delta_into(context.get_discrete_state(self._q_index).value(),

@@ -29,7 +29,14 @@ import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
-from pydrake.systems.framework import BasicVector, Context, DiagramBuilder, LeafSystem, OutputPort
+from pydrake.systems.framework import (
+    BasicVector,
+    Context,
+    DiagramBuilder,
+    LeafSystem,
+    NumericParameterIndex,
+    OutputPort,
+)
 from pydrake.systems.primitives import Multiplexer, ZeroOrderHold
 from pydrake.systems.sensors import Accelerometer, Gyroscope
 
@@ -361,6 +368,7 @@ class TactileSensorBank(LeafSystem):
         output_ports:
         - marg_samples
         - baro_samples
+        - calibration
         - <module>.marg
         - <module>.barometer
 
@@ -370,6 +378,9 @@ class TactileSensorBank(LeafSystem):
     produced during the last update period (MARG: t [s], acc [m/s²], gyro [rad/s], mag
     [gauss] in the chip frame; barometer: t [s], counts, pressure [kPa]).
     ``<module>.marg`` (10) and ``<module>.barometer`` (3) hold each module's latest sample.
+    ``calibration`` (6 per module): the modules' gyroscope biases [rad/s] and hard-iron
+    offsets [gauss] for the current seed, what a calibration of the device would measure
+    (for :class:`~drake_tacto.systems.madgwick.MadgwickFilter`'s ``calibration`` input).
 
     The seed is a numeric parameter (``set_seed``): the same seed gives the same samples.
     """
@@ -408,6 +419,10 @@ class TactileSensorBank(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(self.update_period_s, 0.0, self._update)
         self.DeclareStateOutputPort("marg_samples", self._marg)
         self.DeclareStateOutputPort("baro_samples", self._baro)
+        self.DeclareVectorOutputPort(
+            "calibration", 6 * n, self._calc_calibration,
+            prerequisites_of_calc={self.numeric_parameter_ticket(
+                NumericParameterIndex(self._seed_index))})
         ticket = {self.discrete_state_ticket(self._internal)}
         for i, name in enumerate(self.module_names):
             lm, lb = self._o_lm + 10 * i, self._o_lb + 3 * i
@@ -419,6 +434,12 @@ class TactileSensorBank(LeafSystem):
                 f"{name}.barometer", 3, lambda c, o, lb=lb: o.SetFromVector(
                     c.get_discrete_state(self._internal).value()[lb: lb + 3]),
                 prerequisites_of_calc=ticket)
+
+    def _calc_calibration(self, context: Context, output: BasicVector) -> None:
+        seed = int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0))
+        mp, _ = self._packed_params(seed)
+        output.SetFromVector(np.hstack([mp[:, _MP_GYRO_BIAS:_MP_GYRO_BIAS + 3],
+                                        mp[:, _MP_HARD_IRON:_MP_HARD_IRON + 3]]).ravel())
 
     def set_seed(self, context: Context, seed: int) -> None:
         """Set the noise seed (0 … MAX_SEED) in this system's ``context``."""
