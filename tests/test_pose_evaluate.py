@@ -17,6 +17,7 @@ from drake_tacto.learning.pose.evaluate import (
     EvalConfig,
     assert_disjoint_rows,
     assert_no_leakage,
+    cross_validate,
     distillation_windows,
     evaluate_model,
     fit_selected,
@@ -181,6 +182,10 @@ def test_window_sweep_outputs(dataset, tmp_path):
     plain = {(f.fold, f.iteration): f for f in result.fits if f.kind == "gru"}
     assert all(f.n_train > plain[f.fold, f.iteration].n_train for f in student)
     assert load_model(tmp_path / "models" / "lstm_distilled_w10.safetensors").spec.recurrent == (4,)
+    # The sweep's saved models list their training labels, so they can teach and be scored
+    # on unseen labels.
+    saved = json.loads(sidecar_path(tmp_path / "models" / "lstm_w10.safetensors").read_text())
+    assert saved["extra"]["train_spans_s"]
     for name in [
         "config.json", "alignment.csv", "cv_results.csv", "loss_history.csv",
         "window_sweep.md", "window_sweep.csv", "model_comparison.md", "model_comparison.csv",
@@ -315,3 +320,26 @@ def test_inner_epoch_selection_never_looks_at_the_validation_block(dataset):
     np.testing.assert_array_equal(model.predict(val.gather()), other.predict(val.gather()))
     with pytest.raises(ValueError, match="epoch_selection"):
         dataclasses.replace(TINY, epoch_selection="test")
+    # On distillation windows only the camera-labelled ones validate.
+    teacher, _ = fit_model(ModelSpec("ridge", windows.n_features, 10), train)
+    dense = distillation_windows(windows, fold.train, teacher, stride=1)
+    d_train, d_val = inner_split(dense, config.inner_fraction)
+    assert np.isfinite(d_val.label_t_s).all()
+    assert len(d_val) == round(config.inner_fraction * np.isfinite(dense.label_t_s).sum())
+    assert_disjoint_rows(d_train, d_val)
+
+
+def test_ridge_tuned_under_inner_selection_chooses_without_the_validation_block(dataset):
+    config = dataclasses.replace(TINY, epoch_selection="inner", iterations=1)
+    windows = windows_for(load_runs(dataset, config), 10, config)
+    spec = config.spec("ridge_tuned", windows.n_features, 10)
+    base = cross_validate(windows, spec, config, device="cpu", progress=False, name="ridge_tuned")
+    folds = rolling_folds(windows, config.n_splits)
+    for fit in base.fits:
+        train = windows.select(folds[fit.fold].train)
+        inner_train, inner_val = inner_split(train, config.inner_fraction)
+        maes = {a: np.mean(np.abs(fit_model(ModelSpec("ridge", windows.n_features, 10,
+                                                      ridge_alpha=a), inner_train)[0]
+                                  .predict(inner_val.gather()) - inner_val.y))
+                for a in config.ridge_alphas}
+        assert fit.ridge_alpha == min(maes, key=maes.get)

@@ -122,6 +122,9 @@ def test_missing_and_extra_tensors(tmp_path, windows):
     sidecar_path(path).write_text("{")
     with pytest.raises(ValueError, match=r"m\.json: not valid JSON"):
         load_model(path)
+    sidecar_path(path).write_bytes(b"\xff\xfe")
+    with pytest.raises(ValueError, match=r"m\.json: not valid JSON"):
+        load_model(path)
     sidecar_path(path).write_text(json.dumps({k: v for k, v in sidecar.items()
                                               if k != "feature_names"}))
     with pytest.raises(ValueError, match=r"m\.json: missing key 'feature_names'"):

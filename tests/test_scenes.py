@@ -134,3 +134,10 @@ def test_profile_for_unknown_port_is_named(tmp_path):
     path = _write(tmp_path, GOOD + "profiles: [{port: arm.q_cmd, t_s: [0], values: [[0]]}]\n")
     with pytest.raises(SceneError, match="arm.q_cmd"):
         build_driven_diagram(load_scenario(path), source=str(path))
+
+
+def test_yaml_merge_keys_still_load(tmp_path):
+    # `<<:` is not a duplicated key: the merged keys may be overridden.
+    path = _write(tmp_path, GOOD + "madgwick: {<<: {gain: 0.2, start_time_s: 0.5}, start_time_s: 0.3}\n")
+    s = load_scenario(path)
+    assert (s.madgwick.gain, s.madgwick.start_time_s) == (0.2, 0.3)

@@ -222,3 +222,12 @@ def test_seed_out_of_the_exact_range_is_refused(seed):
     # The seed travels as a double: beyond 2**53 two seeds would give the same noise.
     with pytest.raises(ValueError, match="seed"):
         build_scene(scenario("module_press"), seed=seed)
+
+
+def test_per_seed_constants_cache_stays_small():
+    # The envs draw a sensor seed per episode: the bank keeps only a few seeds' constants.
+    bank = build_scene(scenario("module_press")).sensors
+    for seed in range(50):
+        bank._packed_params(seed)
+    assert len(bank._params_cache) <= 8
+    np.testing.assert_array_equal(bank._packed_params(3)[0], bank._packed_params(3)[0])

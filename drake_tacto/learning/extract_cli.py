@@ -40,10 +40,10 @@ def _cmd_demos(args: argparse.Namespace) -> int:
     )
 
     if args.teleop:
-        from drake_tacto.learning.extract_demos import DEMO_SEED_BASE
+        from drake_tacto.learning.extract_demos import TELEOP_SEED_BASE
 
         path = teleoperate(args.peg, args.orientation, args.out,
-                           seed=DEMO_SEED_BASE + 900 + args.seed)
+                           seed=TELEOP_SEED_BASE + args.seed)
         print(f"wrote {path}")
         print(demo_summary(load_demos([path])))
         return 0

@@ -250,6 +250,8 @@ def thesis_demo_plan() -> list[tuple[str, float, int]]:
 
 DEMO_SEED_BASE = 1_000_000
 """Reset seeds of the scripted demonstration set start here."""
+TELEOP_SEED_BASE = 2_000_000
+"""Reset seeds of keyboard demonstrations (``extract demos --teleop --seed N``) start here."""
 
 
 def write_demo_set(out_dir: str | Path, *, seed: int = 0, progress: bool = True,

@@ -473,6 +473,8 @@ class TactileSensorBank(LeafSystem):
             c[_C_GYRO_RANGE] = math.radians(m.gyro_range_dps)
             c[_C_MAG_NOISE], c[_C_MAG_RANGE] = nf * m.mag_noise_gauss, m.mag_range_gauss
             c[_C_B_W:_C_B_W + 3] = m.earth_field_W_gauss
+            if len(self._params_cache) >= 8:  # envs draw a seed per episode: keep a few
+                self._params_cache.pop(next(iter(self._params_cache)))
             self._params_cache[seed] = (mp, c)
         return self._params_cache[seed]
 

@@ -447,6 +447,8 @@ def cross_validate(
                 [dataclasses.replace(spec, ridge_alpha=a) for a in config.ridge_alphas]
                 if name == "ridge_tuned" else [spec]
             )  # fmt: skip
+            if len(candidates) > 1 and config.epoch_selection == "inner":
+                candidates = [_inner_choice(candidates, train, config.inner_fraction)]
             best = None
             for candidate in candidates:
                 fitter = fit_selected if candidate.kind in RECURRENT_KINDS else fit_model
@@ -494,16 +496,31 @@ def cross_validate(
 
 
 def inner_split(train: WindowSet, fraction: float) -> tuple[WindowSet, WindowSet]:
-    """The last ``fraction`` of ``train``'s windows in time (the inner validation block)
-    and the windows before it that share no sample row with it."""
+    """The last ``fraction`` of ``train``'s camera-labelled windows in time (the inner
+    validation block) and the windows before it that share no sample row with it.
+
+    Only windows with a camera frame (a finite ``label_t_s``) validate: in
+    :func:`distillation_windows` the others carry the teacher's predictions."""
     order = np.argsort(train.end_row, kind="stable")
-    n_val = max(1, round(fraction * len(train)))
-    inner_val = order[-n_val:]
+    labelled = order[np.isfinite(train.label_t_s[order])]
+    if not len(labelled):
+        raise ValueError("no camera-labelled window to choose the epoch on")
+    inner_val = labelled[-max(1, round(fraction * len(labelled))):]
     first_row = train.start_row[inner_val].min()
-    inner_train = order[:-n_val][train.end_row[order[:-n_val]] < first_row]
+    inner_train = order[train.end_row[order] < first_row]
     if not len(inner_train):
         raise ValueError("no training window is left before the inner validation block")
     return train.select(np.sort(inner_train)), train.select(np.sort(inner_val))
+
+
+def _inner_choice(candidates: list[ModelSpec], train: WindowSet, fraction: float) -> ModelSpec:
+    """The candidate (a ridge penalty) with the lowest MAE on :func:`inner_split`'s block."""
+    inner_train, inner_val = inner_split(train, fraction)
+    maes = []
+    for candidate in candidates:
+        model, _ = fit_model(candidate, inner_train)
+        maes.append(float(np.mean(np.abs(model.predict(inner_val.gather()) - inner_val.y))))
+    return candidates[int(np.argmin(maes))]
 
 
 def fit_selected(
@@ -664,7 +681,9 @@ def run_window_sweep(
                 }
                 path = out_dir / "models" / f"{kind}_w{window}.safetensors"
                 path.parent.mkdir(exist_ok=True)
-                extra = {**meta, "fold": result.final_fit.fold, "metrics": result.final_fit.metrics}
+                last = rolling_folds(windows, config.n_splits)[result.final_fit.fold]
+                extra = {**meta, "fold": result.final_fit.fold, "metrics": result.final_fit.metrics,
+                         "train_spans_s": label_spans(windows.select(last.train))}
                 files.append(save_model(path, result.final_model, extra=extra))
         if window == config.compare_window:
             files.append(
@@ -777,11 +796,12 @@ def train_model(
 def label_spans(windows: WindowSet) -> dict[str, list[float]]:
     """Per run, the first and last label time [s] of ``windows`` (a model's training set;
     a rolling split's training labels are contiguous within each run)."""
-    return {
-        windows.run_names[r]: [float(windows.label_t_s[windows.run_id == r].min()),
-                               float(windows.label_t_s[windows.run_id == r].max())]
-        for r in np.unique(windows.run_id)
-    }  # fmt: skip
+    spans = {}
+    for r in np.unique(windows.run_id):
+        t = windows.label_t_s[windows.run_id == r]
+        if np.isfinite(t).any():  # distillation windows without a camera frame carry NaN
+            spans[windows.run_names[r]] = [float(np.nanmin(t)), float(np.nanmax(t))]
+    return spans
 
 
 def in_spans(windows: WindowSet, spans: dict[str, list[float]]) -> np.ndarray:
