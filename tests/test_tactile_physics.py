@@ -68,6 +68,22 @@ def test_accelerometer_reads_gravity_in_chip_frame_at_rest():
                                atol=1e-4)
 
 
+def test_rotated_chips_read_gravity_and_field_in_their_own_frames():
+    # The arm's jaw modules face ±y of the jaws (rotated 90° about x, and the arm's pose):
+    # a transposed rotation or a sign error would show here, not on a level chip.
+    s = scenario("arm_cuboid", noise_free=True)
+    _, scene, sim = run(s, 0.25)
+    pc = scene.plant_context(sim.get_mutable_context())
+    g_W, B_W = np.array([0.0, 0.0, GRAVITY_M_S2]), np.asarray(s.tactile.marg.earth_field_W_gauss)
+    for m, mod in enumerate(scene.modules):
+        R_WC = scene.plant.EvalBodyPoseInWorld(
+            pc, scene.plant.GetBodyByName("skin", mod.instance)).rotation()
+        assert abs(R_WC.col(2)[2]) < 0.5, "the chip is not level"
+        marg = window(scene.logger.marg_array(m), 0.15, 0.25)
+        np.testing.assert_allclose(marg[:, 1:4].mean(axis=0), R_WC.inverse() @ g_W, atol=0.05)
+        np.testing.assert_allclose(marg[:, 7:10].mean(axis=0), R_WC.inverse() @ B_W, atol=2e-3)
+
+
 def test_gyroscope_reads_a_known_rotation_rate():
     s = scenario("arm_cuboid", noise_free=True)
     home = s.arm.home_q_rad
