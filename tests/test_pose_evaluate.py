@@ -204,6 +204,13 @@ def test_window_sweep_outputs(dataset, tmp_path):
         rows = list(csv.DictReader(f))
     seeds = {int(r["seed"]) for r in rows if r["model"] == "lstm"}
     assert seeds == {7 + 1000 * fold + it for fold in range(4) for it in range(2)}
+    # Every CSV row is scikit-learn's metrics of that fit's stored predictions.
+    by_key = {(r["model"], int(r["window"]), int(r["fold"]), int(r["iteration"])): r for r in rows}
+    for fit in result.fits:
+        y = windows_for(load_runs(dataset, TINY), fit.window, TINY).y[fit.val_index]
+        row = by_key[fit.kind, fit.window, fit.fold, fit.iteration]
+        assert float(row["mae"]) == pytest.approx(mean_absolute_error(y, fit.y_pred), rel=1e-12)
+        assert float(row["r2"]) == pytest.approx(r2_score(y, fit.y_pred), rel=1e-12)
     lstm5 = [f for f in result.fits if f.kind == "lstm" and f.window == 5]
     summary = summarize(lstm5)[0]
     assert summary["mae_mean"] == pytest.approx(np.mean([f.metrics["mae"] for f in lstm5]))
