@@ -451,16 +451,15 @@ def cross_validate(
                 candidates = [_inner_choice(candidates, train, config.inner_fraction)]
             best = None
             for candidate in candidates:
-                fitter = fit_selected if candidate.kind in RECURRENT_KINDS else fit_model
-                model, history = fitter(
+                model, history = fit_selected(
                     candidate,
                     train,
                     val,
                     config=config.train,
+                    eval_config=config,
                     device=device,
                     seed=fit_seed,
                     progress=progress,
-                    **({"eval_config": config} if fitter is fit_selected else {}),
                 )
                 y_pred = model.predict(val.gather())
                 mae = float(np.mean(np.abs(y_pred - val.y)))
@@ -534,14 +533,15 @@ def fit_selected(
     seed: int = 0,
     progress: bool = False,
 ) -> tuple[YawModel, TrainHistory]:
-    """:func:`fit_model` with the epoch chosen as ``eval_config.epoch_selection`` says.
+    """:func:`fit_model` with a recurrent model's epoch chosen as
+    ``eval_config.epoch_selection`` says (linear models have no epochs to choose).
 
     ``"inner"``: fit on :func:`inner_split`'s earlier windows, take the epoch with the
     lowest inner-validation MAE, then fit on all of ``train`` for that many epochs and keep
     the last; ``val`` is not used. The history is the final fit's training curve with the
     inner fit's validation curve (up to the chosen epoch).
     """
-    if eval_config.epoch_selection == "validation":
+    if eval_config.epoch_selection == "validation" or spec.kind not in RECURRENT_KINDS:
         return fit_model(spec, train, val, config=config, device=device, seed=seed,
                          progress=progress)
     inner_train, inner_val = inner_split(train, eval_config.inner_fraction)
@@ -777,11 +777,8 @@ def train_model(
             )
         train = distillation_windows(windows, fold.train, teacher, config.distill_stride)
     spec = config.spec(kind, windows.n_features, window)
-    if spec.kind in RECURRENT_KINDS:
-        model, history = fit_selected(spec, train, val, config=config.train, eval_config=config,
-                                      device=device, seed=seed, progress=progress)
-    else:
-        model, history = fit_model(spec, train, val, config=config.train, device=device, seed=seed)
+    model, history = fit_selected(spec, train, val, config=config.train, eval_config=config,
+                                  device=device, seed=seed, progress=progress)
     metrics = regression_metrics(val.y, model.predict(val.gather()))
     extra = _provenance(
         Path(dataset_dir), runs, profile=profile, device=device, seed=seed, metrics=metrics,
