@@ -5,6 +5,7 @@ import textwrap
 import numpy as np
 import pytest
 from conftest import scenario
+from pydrake.multibody.plant import ContactResults
 from pydrake.systems.analysis import Simulator
 
 from drake_tacto.builder import build_scene
@@ -23,6 +24,10 @@ EXPECTED = {
         {"gripper.state": 8, "object.state": 13, "q_WC": 16, "delta_q": 16,
          **{f"module_{s}_{p}.{k}": n for s in ("left", "right") for p in ("proximal", "distal")
             for k, n in (("marg", 10), ("barometer", 3), ("q_WC", 4))}}),
+    "module_press": (
+        {},
+        {"object.state": 13, "q_WC": 4, "delta_q": 4, "module.q_WC": 4, "module.marg": 10,
+         "module.barometer": 3}),
 }
 
 
@@ -36,6 +41,11 @@ def test_exported_ports_present_sized_and_connected(name):
         assert d.GetInputPort(port).size() == size, port
     for port, size in outputs.items():
         assert d.GetOutputPort(port).size() == size, port
+    # The full plant state and the contact results (abstract) are exported in every scene.
+    plant = scene.plant
+    assert d.GetOutputPort("plant.state").size() == plant.num_positions() + plant.num_velocities()
+    assert isinstance(d.GetOutputPort("contact_results").Eval(d.CreateDefaultContext()),
+                      ContactResults)
     n = len(s.modules)
     for block in ("marg_samples", "baro_samples"):
         layout = getattr(scene.sensors, f"{block[:4]}_layout")
