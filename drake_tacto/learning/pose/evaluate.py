@@ -61,6 +61,7 @@ from drake_tacto.learning.pose.models import (
     resolve_device,
     save_model,
     sidecar_path,
+    window_mae,
 )
 from drake_tacto.learning.pose.windows import WindowSet, make_windows
 
@@ -518,7 +519,7 @@ def _inner_choice(candidates: list[ModelSpec], train: WindowSet, fraction: float
     maes = []
     for candidate in candidates:
         model, _ = fit_model(candidate, inner_train)
-        maes.append(float(np.mean(np.abs(model.predict(inner_val.gather()) - inner_val.y))))
+        maes.append(window_mae(model, inner_val))
     return candidates[int(np.argmin(maes))]
 
 

@@ -353,7 +353,8 @@ def fit_model(
     return model, history
 
 
-def _mae(model: YawModel, windows: WindowSet) -> float:
+def window_mae(model: YawModel, windows: WindowSet) -> float:
+    """MAE [rad] of ``model`` on ``windows``."""
     return float(np.mean(np.abs(model.predict(windows.gather()) - windows.y)))
 
 
@@ -366,8 +367,8 @@ def _fit_linear(model: LinearYawModel, train: WindowSet, val: WindowSet | None) 
     regressor.fit(x, train.y)
     model.coef = np.asarray(regressor.coef_, dtype=np.float64).ravel()
     model.intercept = float(regressor.intercept_)
-    val_loss = [_mae(model, val)] if val is not None and len(val) else []
-    return TrainHistory(train_loss=[_mae(model, train)], val_loss=val_loss)
+    val_loss = [window_mae(model, val)] if val is not None and len(val) else []
+    return TrainHistory(train_loss=[window_mae(model, train)], val_loss=val_loss)
 
 
 class _DeviceWindows:
