@@ -1,7 +1,8 @@
 """Controllers of the scenes, all C++ systems in the inner loop.
 
 - Arm joint-position control: the plant's built-in PD (``drake:controller_gains``, implicit in
-  SAP) with the XM430's stall torque as effort limit; the jaws use the same PD with the
+  SAP) with the XM430's stall torque as effort limit and its back-EMF as joint damping (the
+  torque-speed line: no faster than the no-load speed); the jaws use the same PD with the
   gripping force as effort limit, so "close" is a position target past contact that
   saturates at the force limit.
 - The underactuated gripper: one tendon per finger; tension (clipped to its limit) maps to
@@ -74,18 +75,35 @@ def add_arm_position_control(builder: DiagramBuilder, plant: MultibodyPlant,
     to_state = builder.AddNamedSystem("arm.desired_state", MatrixGain(gain))
     builder.Connect(mux.get_output_port(), to_state.get_input_port())
     builder.Connect(to_state.get_output_port(), plant.get_desired_state_input_port(instance))
-    efforts = np.zeros((4, n))
+    # Joint efforts as the servo's current reads them: the drive's torque less the motor's
+    # back-EMF torque b·v (the joint damping, see open_manipulator_x.sdf).
+    nq, nv = plant.num_positions(instance), plant.num_velocities(instance)
+    efforts = np.zeros((4, n + nq + nv))
     forces = np.zeros((2, n))
     for col, name in enumerate(names):
         if name in ARM_JOINTS:
-            efforts[ARM_JOINTS.index(name), col] = 1.0
+            row = ARM_JOINTS.index(name)
+            joint = plant.GetJointByName(name, instance)
+            efforts[row, col] = 1.0
+            efforts[row, n + nq + _velocity_in_instance(plant, instance, joint)] = \
+                -joint.default_damping()
         elif name in JAW_JOINTS:
             forces[JAW_JOINTS.index(name), col] = 1.0
+    drive = builder.AddNamedSystem("arm.efforts_mux", Multiplexer([n, nq + nv]))
+    builder.Connect(plant.get_net_actuation_output_port(instance), drive.get_input_port(0))
+    builder.Connect(plant.get_state_output_port(instance), drive.get_input_port(1))
     eff = builder.AddNamedSystem("arm.efforts", MatrixGain(efforts))
+    builder.Connect(drive.get_output_port(), eff.get_input_port())
     jaw = builder.AddNamedSystem("gripper.forces", MatrixGain(forces))
-    for s in (eff, jaw):
-        builder.Connect(plant.get_net_actuation_output_port(instance), s.get_input_port())
+    builder.Connect(plant.get_net_actuation_output_port(instance), jaw.get_input_port())
     return mux.get_input_port(0), mux.get_input_port(1), eff.get_output_port(), jaw.get_output_port()
+
+
+def _velocity_in_instance(plant: MultibodyPlant, instance: ModelInstanceIndex, joint) -> int:  # noqa: ANN001
+    """Index of a one-dof joint's velocity within its instance's velocities (after Finalize())."""
+    one_hot = np.zeros(plant.num_velocities())
+    one_hot[joint.velocity_start()] = 1.0
+    return int(np.argmax(plant.GetVelocitiesFromArray(instance, one_hot)))
 
 
 def add_tendon_drive(builder: DiagramBuilder, plant: MultibodyPlant,

@@ -100,8 +100,9 @@ class EvalConfig:
             the lowest loss on the validation block it is then scored on, an optimistic
             score) or ``"inner"`` (the epoch is chosen on the last ``inner_fraction`` of
             the fold's training windows, the network is then trained again on all of them
-            for that many epochs, and the validation block is only scored: about 1.8x
-            the training time).
+            for that many epochs, and the validation block is only scored; measured
+            1.0–1.2x the training time: the first pass scores a smaller block and the
+            refit stops at the chosen epoch).
         inner_fraction: share of the training windows that ``"inner"`` selects on.
     """
 
