@@ -1,7 +1,10 @@
 # Thesis chapter 3 scene: OpenMANIPULATOR-X on a table with a tactile module on each jaw,
 # hovering above the 3D-printed cuboid. World frame: x north, y west, z up (table top z = 0).
 name: arm_cuboid
-time_step_s: 0.001
+# 5 ms plant steps (the chapter 3 and 4 tasks read sensor levels per step, not the streams'
+# fast transients); the skins' compliance is then the implicit springs (the explicit bushing
+# needs about 1 ms). The sensors still sample at their own rates, interpolating the physics.
+time_step_s: 0.005
 contact_model: hydroelastic_with_fallback
 directives:
 - add_model: {name: table, file: package://drake_tacto/sdf/table.sdf}
@@ -23,6 +26,8 @@ directives:
     file: package://drake_tacto/sdf/cuboid.sdf
     default_free_body_pose: {body: {translation: [0.16, 0.0, 0.030]}}
 modules: [module_left, module_right]
+tactile:
+  skin: {compliance: springs}
 object_model: cuboid
 arm:
   model: arm

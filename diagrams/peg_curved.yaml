@@ -4,7 +4,8 @@
 # is 0.20 m in front of the arm's base at orientation 0 (the extraction env
 # turns and places it for other orientations).
 name: peg_curved
-time_step_s: 0.001
+# 5 ms plant steps with the skins' implicit springs, as in arm_cuboid.yaml.
+time_step_s: 0.005
 contact_model: hydroelastic_with_fallback
 directives:
 - add_model: {name: table, file: package://drake_tacto/sdf/table.sdf}
@@ -42,4 +43,5 @@ arm:
   jaw_force_limit_N: 6.0
 tactile:
   update_period_s: 0.02
+  skin: {compliance: springs}
 duration_s: 1.0

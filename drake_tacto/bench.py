@@ -16,15 +16,28 @@ from pydrake.systems.analysis import Simulator
 
 from drake_tacto import DIAGRAMS_DIR
 from drake_tacto.io import write_atomically
-from drake_tacto.scene import load_scenario, replace
+from drake_tacto.scene import Scenario, load_scenario, replace
 from drake_tacto.simulate import build_driven_diagram
 
 SCENES = ("arm_cuboid", "gripper_cylinder")
+#: Measured beside the scenes, for reference: the arm scene with the settings its
+#: experiments used until session 9 (1 ms steps, the skins on explicit bushings).
+REFERENCE = {"arm_cuboid@1ms_bushing": ("arm_cuboid", 0.001, "bushing")}
+
+
+def _scenario(name: str) -> Scenario:
+    """A scene by name, or a :data:`REFERENCE` variant of one."""
+    if name not in REFERENCE:
+        return load_scenario(DIAGRAMS_DIR / f"{name}.yaml")
+    scene, time_step_s, compliance = REFERENCE[name]
+    scenario = replace(load_scenario(DIAGRAMS_DIR / f"{scene}.yaml"), time_step_s=time_step_s)
+    scenario.tactile.skin.compliance = compliance
+    return scenario
 
 
 def time_run(scene_name: str, *, sensors: bool, duration_s: float, seed: int = 0) -> float:
     """Wall time [s] of simulating ``duration_s`` of a scene (build and warm-up excluded)."""
-    scenario = load_scenario(DIAGRAMS_DIR / f"{scene_name}.yaml")
+    scenario = _scenario(scene_name)
     diagram, _ = build_driven_diagram(scenario, seed=seed, sensors=sensors)
     simulator = Simulator(diagram)
     simulator.Initialize()
@@ -98,7 +111,7 @@ def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
     results: dict[str, dict[str, float]] = {}
     phases: list[dict[str, float]] = []
     try:
-        for name in SCENES:
+        for name in (*SCENES, *REFERENCE):
             times: dict[str, list[float]] = {"bare": [], "full": []}
             for _ in range(repeats):
                 for key in times:
@@ -116,12 +129,16 @@ def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
         if pinned:
             os.sched_setaffinity(0, cores)
     time_step_s = load_scenario(DIAGRAMS_DIR / f"{SCENES[0]}.yaml").time_step_s
-    rows = ["| scene | real-time factor, bare plant | with tactile sensors + Madgwick | "
-            "sensing overhead | (medians: bare, sensing, overhead) |", "|---|---|---|---|---|"]
+    rows = ["| scene | plant step, skin compliance | real-time factor, bare plant | with "
+            "tactile sensors + Madgwick | sensing overhead | (medians: bare, sensing, "
+            "overhead) |", "|---|---|---|---|---|---|"]
     for name, r in results.items():
         overhead = r["bare"] / r["full"] - 1.0
         med = r["bare_median"] / r["full_median"] - 1.0
-        rows.append(f"| {name} | {r['bare']:.2f} | {r['full']:.2f} | {100 * overhead:+.1f}% | "
+        sc = _scenario(name)
+        label = f"{REFERENCE[name][0]} (reference)" if name in REFERENCE else name
+        rows.append(f"| {label} | {1e3 * sc.time_step_s:g} ms, {sc.tactile.skin.compliance} | "
+                    f"{r['bare']:.2f} | {r['full']:.2f} | {100 * overhead:+.1f}% | "
                     f"{r['bare_median']:.2f}, {r['full_median']:.2f}, {100 * med:+.1f}% |")
     body = "\n".join([
         "## Simulation speed (`drake-tacto bench`)",
@@ -138,7 +155,7 @@ def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
         f"{repeats}); contacts at the end of each phase (each hydroelastic face is one SAP "
         "contact constraint).",
         "",
-        "| object | phase [s] | real-time factor | wall per 1 ms step [ms] | hydroelastic "
+        f"| object | phase [s] | real-time factor | wall per {1e3 * time_step_s:g} ms step [ms] | hydroelastic "
         "surfaces (faces) | point contacts |",
         "|---|---|---|---|---|---|",
         *[f"| {'yes' if p['object'] else 'removed'} | {p['t0_s']:.2f}–{p['t1_s']:.2f} | {(p['t1_s'] - p['t0_s']) / p['wall_s']:.2f} | "

@@ -65,7 +65,9 @@ from drake_tacto.systems.madgwick import MadgwickFilter
 from drake_tacto.systems.tactile import (
     TactileModuleHandles,
     TactileSensorBank,
+    add_skin_compliance,
     add_tactile_sensors,
+    max_bushing_step_s,
 )
 
 
@@ -95,7 +97,7 @@ class Scene:
             self.sensors.set_seed(self.sensors.GetMyMutableContextFromRoot(root_context), seed)
 
     def place_skins(self, root_context: Context) -> None:
-        """Put every skin at its rest pose on its mount (zero bushing deflection, at rest).
+        """Put every skin at its rest pose on its mount (its compliance undeflected, at rest).
 
         Call after changing the arm or gripper positions in a context.
         """
@@ -145,6 +147,8 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
                  for i in range(plant.num_model_instances())}
     modules = [TactileModuleHandles(name, _model_instance(plant, name, "modules", source))
                for name in scenario.modules]
+    _check_modules(plant, modules, source)
+    add_skin_compliance(plant, [m.instance for m in modules], scenario.tactile.skin)
     arm = under = hand = obj = None
     if scenario.arm:
         arm = _model_instance(plant, scenario.arm.model, "arm.model", source)
@@ -165,7 +169,14 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
                              f"{scenario.operator.body!r} in {scenario.operator.model!r}")
         hand = add_operator_hand(plant, target, scenario.operator)
     plant.Finalize()
-    _check_parts(plant, modules, obj, scenario.object_model, source)
+    _check_object(plant, obj, scenario.object_model, source)
+    if modules and scenario.tactile.skin.compliance == "bushing":
+        limit = max_bushing_step_s(plant, [m.instance for m in modules], scenario.tactile.skin)
+        if scenario.time_step_s > limit:
+            raise SceneError(
+                f"{source}: key 'time_step_s': {scenario.time_step_s} s is too long for "
+                f"tactile.skin.compliance 'bushing' (an explicit force element, stable up to "
+                f"about {limit * 1e3:.2f} ms here); use a shorter step or 'springs'")
     if arm is not None:
         q = plant.GetDefaultPositions(arm)
         q[:4] = scenario.arm.home_q_rad
@@ -211,9 +222,9 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
                  instances)
 
 
-def _check_parts(plant: MultibodyPlant, modules: list[TactileModuleHandles],
-                 obj: ModelInstanceIndex | None, obj_name: str, source: str) -> None:
-    """Modules must be tactile modules; the object must be one free body."""
+def _check_modules(plant: MultibodyPlant, modules: list[TactileModuleHandles],
+                   source: str) -> None:
+    """Modules must be tactile modules."""
     for mod in modules:
         if not (plant.HasBodyNamed(mod.skin_body_name, mod.instance)
                 and plant.HasBodyNamed("mount", mod.instance)
@@ -223,6 +234,11 @@ def _check_parts(plant: MultibodyPlant, modules: list[TactileModuleHandles],
                              f"(models/sdf/tactile_module.sdf: bodies mount and "
                              f"{mod.skin_body_name}, frames skin_rest and "
                              f"{mod.chip_frame_name})")
+
+
+def _check_object(plant: MultibodyPlant, obj: ModelInstanceIndex | None, obj_name: str,
+                  source: str) -> None:
+    """The object must be one free body."""
     if obj is not None:
         free = [b for b in plant.GetFloatingBaseBodies()
                 if plant.get_body(b).model_instance() == obj]
@@ -262,7 +278,7 @@ def _rest_skins_by_default(plant: MultibodyPlant, modules: list[TactileModuleHan
 
 def _filter_skin_mount_collisions(plant: MultibodyPlant, scene_graph: SceneGraph,
                                   modules: list[TactileModuleHandles]) -> None:
-    """A skin does not collide with the body that carries its module (its bushing holds it)."""
+    """A skin does not collide with the body that carries its module (its compliance holds it)."""
     manager = scene_graph.collision_filter_manager()
     for mod in modules:
         mount = plant.GetBodyByName("mount", mod.instance)

@@ -7,7 +7,7 @@ joint1.
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.multibody.inverse_kinematics import InverseKinematics
+from pydrake.multibody.inverse_kinematics import InverseKinematics, PointToPointDistanceConstraint
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import ModelInstanceIndex
 from pydrake.solvers import Solve
@@ -45,8 +45,13 @@ def solve_arm_ik(plant: MultibodyPlant, arm: ModelInstanceIndex, p_WE: np.ndarra
         arm_q0[:4] = q_seed
     plant.SetPositions(context, arm, arm_q0)
     q0 = plant.GetPositions(context)
-    # Hold every other position at its default value.
+    # Hold every other position at its default value. InverseKinematics imposes the plant's
+    # distance constraints, here the skins' compliant springs: they are forces, not
+    # kinematics, and with the skins held they would pin the arm, so they go.
     prog = ik.get_mutable_prog()
+    for binding in prog.GetAllConstraints():
+        if isinstance(binding.evaluator(), PointToPointDistanceConstraint):
+            prog.RemoveConstraint(binding)
     arm_mask = np.zeros(plant.num_positions(), dtype=bool)
     for name in ("joint1", "joint2", "joint3", "joint4"):
         arm_mask[plant.GetJointByName(name, arm).position_start()] = True

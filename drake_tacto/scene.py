@@ -20,7 +20,7 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.parsing import ModelDirective
 
-from drake_tacto.systems.tactile import MAX_SEED, TactileConfig
+from drake_tacto.systems.tactile import MAX_SEED, SKIN_COMPLIANCES, TactileConfig
 
 
 @dataclass
@@ -303,6 +303,16 @@ def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
         ("tactile.marg.earth_field_W_gauss", len(marg.earth_field_W_gauss) == 3,
          "must have 3 entries (x north, y west, z up)"),
     ]
+    skin = t.skin
+    rules.append(("tactile.skin.compliance", skin.compliance in SKIN_COMPLIANCES,
+                  f"must be one of {', '.join(SKIN_COMPLIANCES)}"))
+    for name in ("force_stiffness_N_per_m", "torque_stiffness_Nm_per_rad",
+                 "force_damping_Ns_per_m", "torque_damping_Nms_per_rad"):
+        values = getattr(skin, name)
+        low_ok = all(v > 0 for v in values) if "stiffness" in name else all(v >= 0 for v in values)
+        rules.append((f"tactile.skin.{name}", len(values) == 3 and low_ok,
+                      "must have 3 entries (x, y, z of the skin frame), each "
+                      + ("positive" if "stiffness" in name else "not negative")))
     for sensor, cfg in (("barometer", baro), ("marg", marg)):
         rules.append((f"tactile.{sensor}.jitter_s", 0 <= cfg.jitter_s < 0.25 / cfg.rate_hz
                       if cfg.rate_hz > 0 else True, "must be in [0, a quarter sample period)"))

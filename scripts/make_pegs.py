@@ -138,7 +138,8 @@ def scene_yaml(spec: PegSpec) -> str:
 # is {spec.hole_x_m:.2f} m in front of the arm's base at orientation 0 (the extraction env
 # turns and places it for other orientations).
 name: peg_{spec.name}
-time_step_s: 0.001
+# 5 ms plant steps with the skins' implicit springs, as in arm_cuboid.yaml.
+time_step_s: 0.005
 contact_model: hydroelastic_with_fallback
 directives:
 - add_model: {{name: table, file: package://drake_tacto/sdf/table.sdf}}
@@ -176,6 +177,7 @@ arm:
   jaw_force_limit_N: 6.0
 tactile:
   update_period_s: 0.02
+  skin: {{compliance: springs}}
 duration_s: 1.0
 """
 

@@ -121,6 +121,14 @@ def test_good_minimal_scene_loads(tmp_path):
     (GOOD + "profiles: [{port: p, t_s: [0], values: [[0]]}, {port: p, t_s: [0], values: [[1]]}]\n",
      ["scene.yaml", "profiles[1]", "'p'"]),
     (GOOD + "duration_s: 1\nduration_s: 2\n", ["scene.yaml", "duration_s", "twice"]),
+    (GOOD + "tactile: {skin: {compliance: rubber}}\n",
+     ["scene.yaml", "tactile.skin.compliance", "bushing", "springs"]),
+    (GOOD + "tactile: {skin: {force_stiffness_N_per_m: [4000, 0, 4000]}}\n",
+     ["scene.yaml", "tactile.skin.force_stiffness_N_per_m", "positive"]),
+    (GOOD + "tactile: {skin: {torque_damping_Nms_per_rad: [1.0e-4, 1.0e-4]}}\n",
+     ["scene.yaml", "tactile.skin.torque_damping_Nms_per_rad", "3 entries"]),
+    # The explicit bushing diverges at long steps; the implicit springs do not.
+    (GOOD + "time_step_s: 0.005\n", ["scene.yaml", "time_step_s", "bushing", "springs"]),
     # Parts that are not what their key says.
     (GOOD_TABLE.replace("modules: [module]", "modules: [table]"),
      ["scene.yaml", "modules", "'table'", "not a tactile module"]),

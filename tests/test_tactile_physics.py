@@ -4,13 +4,14 @@ import numpy as np
 import pytest
 from conftest import run, scenario, window
 from pydrake.common.eigen_geometry import Quaternion
+from pydrake.common.schema import Rotation
 from pydrake.math import RotationMatrix
 from pydrake.systems.analysis import Simulator
 
 from drake_tacto.builder import build_scene
 from drake_tacto.scene import InputProfile
 from drake_tacto.simulate import build_driven_diagram
-from drake_tacto.systems.tactile import GRAVITY_M_S2
+from drake_tacto.systems.tactile import GRAVITY_M_S2, SPRING_LENGTH_M, SkinConfig, skin_springs
 
 
 def _without_weight(s):
@@ -247,3 +248,63 @@ def test_per_seed_constants_cache_stays_small():
         bank._packed_params(seed)
     assert len(bank._params_cache) <= 8
     np.testing.assert_array_equal(bank._packed_params(3)[0], bank._packed_params(3)[0])
+
+
+def test_skin_springs_have_the_configured_stiffness_and_damping():
+    # Small-deflection stiffness of the nine springs about the skin frame's origin:
+    # K = Σ k u uᵀ over [u; p × u] (u the spring's axis, p its skin end), and D alike.
+    cfg = SkinConfig(force_stiffness_N_per_m=[4000.0, 3000.0, 5000.0],
+                     torque_stiffness_Nm_per_rad=[0.1, 0.2, 0.05],
+                     force_damping_Ns_per_m=[3.6, 2.0, 4.0],
+                     torque_damping_Nms_per_rad=[1.2e-4, 3e-4, 1e-4])
+    K, D = np.zeros((6, 6)), np.zeros((6, 6))
+    for p_mount, p_skin, stiffness, damping in skin_springs(cfg):
+        u = (p_skin - p_mount) / np.linalg.norm(p_skin - p_mount)
+        assert np.linalg.norm(p_skin - p_mount) == pytest.approx(SPRING_LENGTH_M)
+        assert stiffness >= 0 and damping >= 0
+        g = np.concatenate([u, np.cross(p_skin, u)])
+        K += stiffness * np.outer(g, g)
+        D += damping * np.outer(g, g)
+    np.testing.assert_allclose(K, np.diag(cfg.force_stiffness_N_per_m + cfg.torque_stiffness_Nm_per_rad),
+                               atol=1e-9)
+    np.testing.assert_allclose(D, np.diag(cfg.force_damping_Ns_per_m + cfg.torque_damping_Nms_per_rad),
+                               atol=1e-12)
+
+
+def _skin_deflection(compliance: str, time_step_s: float, *, weight_kg: float | None,
+                     sideways: bool = False) -> tuple[np.ndarray, float]:
+    """Steady deflection of module_press's skin on its mount (p_RS [m], skin_rest frame R)
+    and the barometer's mean reading [kPa], noise-free."""
+    s = scenario("module_press", noise_free=True, time_step_s=time_step_s)
+    s.tactile.skin.compliance = compliance
+    if sideways:  # the module on its side: its own weight shears the skin along its y axis
+        s.directives[1].add_weld.X_PC.rotation = Rotation(RotationMatrix.MakeXRotation(np.pi / 2))
+    if weight_kg is None:
+        s.directives = s.directives[:2]
+        s.object_model = ""
+    diagram, scene, sim = run(s, 0.1, log=True)
+    pc = scene.plant_context(sim.get_mutable_context())
+    if weight_kg is not None:
+        scene.plant.GetBodyByName("body", scene.instances["weight"]).SetMass(pc, weight_kg)
+    sim.AdvanceTo(0.8)
+    instance = scene.modules[0].instance
+    rest = scene.plant.GetFrameByName("skin_rest", instance)
+    p_RS = scene.plant.GetBodyByName("skin", instance).body_frame().CalcPose(pc, rest).translation()
+    return p_RS, window(scene.logger.baro_array(0), 0.5, 0.75)[:, 2].mean()
+
+
+@pytest.mark.parametrize("compliance, time_step_s", [("bushing", 0.001), ("springs", 0.001),
+                                                     ("springs", 0.005)])
+def test_both_skin_compliances_deflect_by_load_over_stiffness(compliance, time_step_s):
+    k = SkinConfig().force_stiffness_N_per_m[0]
+    # Normal: a 0.2 kg weight compresses the skin by m g / k and loads the barometer.
+    p_RS, baro_kPa = _skin_deflection(compliance, time_step_s, weight_kg=0.2)
+    skin_kg = 0.005
+    assert -p_RS[2] == pytest.approx((0.2 + skin_kg) * GRAVITY_M_S2 / k, rel=0.02)
+    cfg = scenario("module_press").tactile.barometer
+    assert baro_kPa - cfg.baseline_kPa == pytest.approx(
+        cfg.sensitivity_kPa_per_N * 0.2 * GRAVITY_M_S2, abs=0.07)
+    # Shear: on its side, the skin's own weight pulls it along the surface by m g / k.
+    p_RS, _ = _skin_deflection(compliance, time_step_s, weight_kg=None, sideways=True)
+    assert np.linalg.norm(p_RS) == pytest.approx(skin_kg * GRAVITY_M_S2 / k, rel=0.02)
+    assert abs(p_RS[2]) < 1e-3 * np.linalg.norm(p_RS)

@@ -2,8 +2,8 @@
 
 Physics to signal, per module:
 
-- the skin is a free body tied to its mount by a linear bushing (models/sdf/tactile_module.sdf);
-  contact with an object deforms that compliant structure;
+- the skin is a free body tied to its mount by a compliant structure (:class:`SkinConfig`: a
+  linear bushing, or the same stiffness as implicit springs); contact with an object deforms it;
 - barometer (MPL115A2-like, about 400 Hz): the normal load transmitted through the structure,
   i.e. the contact force on the skin along the module normal, low-passed by the polyurethane,
   plus a baseline, noise, 10-bit quantisation over 50–115 kPa;
@@ -28,7 +28,7 @@ import numba
 import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import ModelInstanceIndex
+from pydrake.multibody.tree import LinearBushingRollPitchYaw, ModelInstanceIndex
 from pydrake.systems.framework import (
     BasicVector,
     Context,
@@ -121,12 +121,41 @@ class MargConfig:
     World Magnetic Model at St. John's, NL (the thesis rig), 2024-01-01."""
 
 
+SKIN_COMPLIANCES = ("bushing", "springs")
+
+
+@dataclass
+class SkinConfig:
+    """The compliant structure that ties a module's skin to its mount.
+
+    Stiffness and damping act between the mount's ``skin_rest`` frame and the skin body
+    frame S (axes x, y along the contact surface, z its outward normal); the defaults give
+    about 1.3 mm of compression at 5 N and damping near 0.4 of critical for the 5 g skin.
+    """
+
+    compliance: str = "bushing"
+    """How the structure is simulated. ``"bushing"``: Drake's ``LinearBushingRollPitchYaw``,
+    an explicit force element, stable only for plant steps well below 2/ω (about 1 ms for the
+    defaults). ``"springs"``: the same stiffness and damping as nine compliant distance
+    constraints (three per axis, see :func:`skin_springs`) that SAP integrates implicitly,
+    stable at 5 ms steps; the two agree for small deflections."""
+    force_stiffness_N_per_m: list[float] = field(default_factory=lambda: [4000.0] * 3)
+    """Translational stiffness along S's x, y, z [N/m]."""
+    torque_stiffness_Nm_per_rad: list[float] = field(default_factory=lambda: [0.1] * 3)
+    """Torsional stiffness about S's x, y, z [N·m/rad]."""
+    force_damping_Ns_per_m: list[float] = field(default_factory=lambda: [3.6] * 3)
+    """Translational damping along S's x, y, z [N·s/m]."""
+    torque_damping_Nms_per_rad: list[float] = field(default_factory=lambda: [1.2e-4] * 3)
+    """Torsional damping about S's x, y, z [N·m·s/rad]."""
+
+
 @dataclass
 class TactileConfig:
-    """Sensor models of every tactile module in a scene."""
+    """Sensor models of every tactile module in a scene, and its skins' compliance."""
 
     barometer: BarometerConfig = field(default_factory=BarometerConfig)
     marg: MargConfig = field(default_factory=MargConfig)
+    skin: SkinConfig = field(default_factory=SkinConfig)
     update_period_s: float = 0.05
     """Period of the batched Python update that turns buffered physics into samples [s]: the
     streams are delivered in blocks of this length (each sample keeps its own timestamp).
@@ -499,6 +528,76 @@ class TactileSensorBank(LeafSystem):
         discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
         discrete_state.get_mutable_vector(self._baro).SetFromVector(baro)
         discrete_state.get_mutable_vector(self._marg).SetFromVector(marg)
+
+
+#: Length of each compliant distance constraint of the ``springs`` compliance [m].
+SPRING_LENGTH_M = 0.010
+
+
+def skin_springs(config: SkinConfig) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
+    """The nine springs that give ``config``'s stiffness and damping, in the skin frame S.
+
+    For each axis a, one spring along a through S's origin and a pair along a at ±r on the
+    next axis b: the three carry a's translation, the pair alone the rotation about the third
+    axis c. With r² = 2·max(k_c/k_a, d_c/d_a) (k stiffness, d damping; torsional over
+    translational) every spring's constants are non-negative:
+    pair k = k_c / (2 r²), centre k = k_a − k_c / r², and the same for damping. The springs
+    are at their free length at rest, so they add no cross-coupling to first order.
+
+    Returns (p_S of the mount end at rest, p_S of the skin end, stiffness [N/m],
+    damping [N·s/m]) per spring; springs with neither stiffness nor damping are left out.
+    """
+    k, kt = config.force_stiffness_N_per_m, config.torque_stiffness_Nm_per_rad
+    d, dt = config.force_damping_Ns_per_m, config.torque_damping_Nms_per_rad
+    springs = []
+    for a in range(3):
+        b, c = (a + 1) % 3, (a + 2) % 3
+        r2 = 2.0 * max(kt[c] / k[a], dt[c] / d[a] if d[a] > 0 else 0.0)
+        pair_k, pair_d = kt[c] / (2.0 * r2), (dt[c] / (2.0 * r2) if d[a] > 0 else 0.0)
+        legs = [(0.0, k[a] - 2.0 * pair_k, d[a] - 2.0 * pair_d)]
+        legs += [(sign * math.sqrt(r2), pair_k, pair_d) for sign in (-1.0, 1.0)]
+        for offset, stiffness, damping in legs:
+            if stiffness <= 0.0 and damping <= 0.0:
+                continue
+            p_skin = np.zeros(3)
+            p_skin[b] = offset
+            p_mount = p_skin.copy()
+            p_mount[a] -= SPRING_LENGTH_M
+            springs.append((p_mount, p_skin, max(stiffness, 0.0), max(damping, 0.0)))
+    return springs
+
+
+def add_skin_compliance(plant: MultibodyPlant, instances: list[ModelInstanceIndex],
+                        config: SkinConfig, skin_body_name: str = "skin") -> None:
+    """Tie each module's skin to its mount (frame ``skin_rest``), before ``Finalize()``."""
+    for instance in instances:
+        rest = plant.GetFrameByName("skin_rest", instance)
+        skin = plant.GetBodyByName(skin_body_name, instance)
+        if config.compliance == "bushing":
+            plant.AddForceElement(LinearBushingRollPitchYaw(
+                rest, skin.body_frame(), config.torque_stiffness_Nm_per_rad,
+                config.torque_damping_Nms_per_rad, config.force_stiffness_N_per_m,
+                config.force_damping_Ns_per_m))
+            continue
+        X_MR = rest.GetFixedPoseInBodyFrame()  # skin_rest in the mount body's frame
+        for p_RP, p_SQ, stiffness, damping in skin_springs(config):
+            plant.AddDistanceConstraint(rest.body(), X_MR.multiply(p_RP), skin, p_SQ,
+                                        SPRING_LENGTH_M, stiffness, damping)
+
+
+def max_bushing_step_s(plant: MultibodyPlant, instances: list[ModelInstanceIndex],
+                       config: SkinConfig, skin_body_name: str = "skin") -> float:
+    """Largest plant step [s] at which the explicit bushing stays stable: 1.5/ω, i.e. well
+    inside the undamped limit 2/ω, with ω the fastest of the skin's six spring-mass modes."""
+    context = plant.CreateDefaultContext()
+    omega = 0.0
+    for instance in instances:
+        M = plant.GetBodyByName(skin_body_name, instance).CalcSpatialInertiaInBodyFrame(context)
+        mass, inertia = M.get_mass(), M.CalcRotationalInertia().get_moments()
+        for a in range(3):
+            omega = max(omega, math.sqrt(config.force_stiffness_N_per_m[a] / mass),
+                        math.sqrt(config.torque_stiffness_Nm_per_rad[a] / inertia[a]))
+    return 1.5 / omega if omega > 0 else math.inf
 
 
 @dataclass
