@@ -313,6 +313,13 @@ def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
         rules.append((f"tactile.skin.{name}", len(values) == 3 and low_ok,
                       "must have 3 entries (x, y, z of the skin frame), each "
                       + ("positive" if "stiffness" in name else "not negative")))
+    if skin.compliance == "springs" and len(skin.force_damping_Ns_per_m) == 3 \
+            and len(skin.torque_damping_Nms_per_rad) == 3:
+        # The springs along axis a also carry the torsional damping about a + 2.
+        rules.append(("tactile.skin.force_damping_Ns_per_m", all(
+            skin.force_damping_Ns_per_m[a] > 0 or skin.torque_damping_Nms_per_rad[(a + 2) % 3] == 0
+            for a in range(3)), "must be positive along x, y, z where the torsional damping about "
+            "z, x, y is (the springs carry both)"))
     for sensor, cfg in (("barometer", baro), ("marg", marg)):
         rules.append((f"tactile.{sensor}.jitter_s", 0 <= cfg.jitter_s < 0.25 / cfg.rate_hz
                       if cfg.rate_hz > 0 else True, "must be in [0, a quarter sample period)"))

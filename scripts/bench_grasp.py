@@ -19,7 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from drake_tacto.bench import replace_section
+from drake_tacto.envs.grasp import DEFAULT_SCENE
 from drake_tacto.learning.grasp import make_env, make_vec_env
+from drake_tacto.scene import load_scenario
 
 
 def attempts_per_s_single(n_attempts: int, seed: int = 0) -> float:
@@ -76,13 +78,14 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("BENCHMARKS.md"))
     args = parser.parse_args()
     load0 = os.getloadavg()[0]
+    time_step_ms = 1e3 * load_scenario(DEFAULT_SCENE).time_step_s
     single = attempts_per_s_single(args.attempts)
     vec = attempts_per_s_vec(args.workers, args.attempts)
     load1 = os.getloadavg()[0]
     body = "\n".join([
         "## Grasp approach (`python scripts/bench_grasp.py`)",
         "",
-        f"One env step = one grasp attempt (0.85 s simulated, 1 ms plant step, all sensors "
+        f"One env step = one grasp attempt (0.85 s simulated, {time_step_ms:g} ms plant step, all sensors "
         f"and Madgwick filters), random actions, {args.attempts} attempts per configuration; "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores shared with "
         f"other jobs (1-min load average {load0:.1f} before, {load1:.1f} after), "

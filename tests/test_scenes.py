@@ -127,6 +127,8 @@ def test_good_minimal_scene_loads(tmp_path):
      ["scene.yaml", "tactile.skin.force_stiffness_N_per_m", "positive"]),
     (GOOD + "tactile: {skin: {torque_damping_Nms_per_rad: [1.0e-4, 1.0e-4]}}\n",
      ["scene.yaml", "tactile.skin.torque_damping_Nms_per_rad", "3 entries"]),
+    (GOOD + "tactile: {skin: {compliance: springs, force_damping_Ns_per_m: [0.0, 3.6, 3.6]}}\n",
+     ["scene.yaml", "tactile.skin.force_damping_Ns_per_m", "torsional"]),
     # The explicit bushing diverges at long steps; the implicit springs do not.
     (GOOD + "time_step_s: 0.005\n", ["scene.yaml", "time_step_s", "bushing", "springs"]),
     # Parts that are not what their key says.

@@ -552,6 +552,9 @@ def skin_springs(config: SkinConfig) -> list[tuple[np.ndarray, np.ndarray, float
     springs = []
     for a in range(3):
         b, c = (a + 1) % 3, (a + 2) % 3
+        if d[a] <= 0 < dt[c]:
+            raise ValueError(f"skin springs: torsional damping about axis {c} needs "
+                             f"translational damping along axis {a} (the same springs carry both)")
         r2 = 2.0 * max(kt[c] / k[a], dt[c] / d[a] if d[a] > 0 else 0.0)
         pair_k, pair_d = kt[c] / (2.0 * r2), (dt[c] / (2.0 * r2) if d[a] > 0 else 0.0)
         legs = [(0.0, k[a] - 2.0 * pair_k, d[a] - 2.0 * pair_d)]
