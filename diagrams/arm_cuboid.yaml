@@ -1,10 +1,11 @@
 # Thesis chapter 3 scene: OpenMANIPULATOR-X on a table with a tactile module on each jaw,
 # hovering above the 3D-printed cuboid. World frame: x north, y west, z up (table top z = 0).
 name: arm_cuboid
-# 5 ms plant steps (the chapter 3 and 4 tasks read sensor levels per step, not the streams'
-# fast transients); the skins' compliance is then the implicit springs (the explicit bushing
-# needs about 1 ms). The sensors still sample at their own rates, interpolating the physics.
-time_step_s: 0.005
+# 2.5 ms plant steps with the skins' compliance as implicit springs (the explicit bushing
+# needs about 1 ms): grasp outcomes agree with 1 ms steps, at twice the speed (at 5 ms they
+# do not: BENCHMARKS.md). The sensors still sample at their own rates, interpolating the
+# physics between steps.
+time_step_s: 0.0025
 contact_model: hydroelastic_with_fallback
 directives:
 - add_model: {name: table, file: package://drake_tacto/sdf/table.sdf}

@@ -4,8 +4,8 @@
 # is 0.18 m in front of the arm's base at orientation 0 (the extraction env
 # turns and places it for other orientations).
 name: peg_slanted
-# 5 ms plant steps with the skins' implicit springs, as in arm_cuboid.yaml.
-time_step_s: 0.005
+# 2.5 ms plant steps with the skins' implicit springs, as in arm_cuboid.yaml.
+time_step_s: 0.0025
 contact_model: hydroelastic_with_fallback
 directives:
 - add_model: {name: table, file: package://drake_tacto/sdf/table.sdf}

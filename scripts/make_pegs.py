@@ -138,8 +138,8 @@ def scene_yaml(spec: PegSpec) -> str:
 # is {spec.hole_x_m:.2f} m in front of the arm's base at orientation 0 (the extraction env
 # turns and places it for other orientations).
 name: peg_{spec.name}
-# 5 ms plant steps with the skins' implicit springs, as in arm_cuboid.yaml.
-time_step_s: 0.005
+# 2.5 ms plant steps with the skins' implicit springs, as in arm_cuboid.yaml.
+time_step_s: 0.0025
 contact_model: hydroelastic_with_fallback
 directives:
 - add_model: {{name: table, file: package://drake_tacto/sdf/table.sdf}}

@@ -135,8 +135,8 @@ class SkinConfig:
 
     compliance: str = "bushing"
     """How the structure is simulated. ``"bushing"``: Drake's ``LinearBushingRollPitchYaw``,
-    an explicit force element, stable only for plant steps well below 2/ω (about 1 ms for the
-    defaults). ``"springs"``: the same stiffness and damping as nine compliant distance
+    an explicit force element, stable only for plant steps well below 2/ω (the builder allows
+    up to 1.5/ω, 1.7 ms for the defaults; the scenes use 1 ms). ``"springs"``: the same stiffness and damping as nine compliant distance
     constraints (three per axis, see :func:`skin_springs`) that SAP integrates implicitly,
     stable at 5 ms steps; the two agree for small deflections."""
     force_stiffness_N_per_m: list[float] = field(default_factory=lambda: [4000.0] * 3)
