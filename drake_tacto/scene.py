@@ -11,6 +11,7 @@ or a wrong type is an error that names the file and the key.
 
 import copy
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -310,8 +311,9 @@ def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
                  "force_damping_Ns_per_m", "torque_damping_Nms_per_rad"):
         values = getattr(skin, name)
         low_ok = all(v > 0 for v in values) if "stiffness" in name else all(v >= 0 for v in values)
-        rules.append((f"tactile.skin.{name}", len(values) == 3 and low_ok,
-                      "must have 3 entries (x, y, z of the skin frame), each "
+        rules.append((f"tactile.skin.{name}",
+                      len(values) == 3 and low_ok and all(math.isfinite(v) for v in values),
+                      "must have 3 entries (x, y, z of the skin frame), each finite and "
                       + ("positive" if "stiffness" in name else "not negative")))
     if skin.compliance == "springs" and len(skin.force_damping_Ns_per_m) == 3 \
             and len(skin.torque_damping_Nms_per_rad) == 3:

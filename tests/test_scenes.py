@@ -131,6 +131,9 @@ def test_good_minimal_scene_loads(tmp_path):
      ["scene.yaml", "tactile.skin.force_damping_Ns_per_m", "torsional"]),
     # The explicit bushing diverges at long steps; the implicit springs do not.
     (GOOD + "time_step_s: 0.005\n", ["scene.yaml", "time_step_s", "bushing", "springs"]),
+    (GOOD + "time_step_s: 0.0015\n", ["scene.yaml", "time_step_s", "bushing", "1.2"]),
+    (GOOD + "tactile: {skin: {torque_stiffness_Nm_per_rad: [.inf, 0.1, 0.1]}}\n",
+     ["scene.yaml", "tactile.skin.torque_stiffness_Nm_per_rad", "finite"]),
     # Parts that are not what their key says.
     (GOOD_TABLE.replace("modules: [module]", "modules: [table]"),
      ["scene.yaml", "modules", "'table'", "not a tactile module"]),

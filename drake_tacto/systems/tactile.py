@@ -135,10 +135,12 @@ class SkinConfig:
 
     compliance: str = "bushing"
     """How the structure is simulated. ``"bushing"``: Drake's ``LinearBushingRollPitchYaw``,
-    an explicit force element, stable only for plant steps well below 2/ω (the builder allows
-    up to 1.5/ω, 1.7 ms for the defaults; the scenes use 1 ms). ``"springs"``: the same stiffness and damping as nine compliant distance
+    an explicit force element, stable only for short plant steps (the builder refuses steps
+    past :func:`max_bushing_step_s`, 1.2 ms for the defaults; `gripper_cylinder` and
+    `module_press` use 1 ms). ``"springs"``: the same stiffness and damping as nine compliant distance
     constraints (three per axis, see :func:`skin_springs`) that SAP integrates implicitly,
-    stable at 5 ms steps; the two agree for small deflections."""
+    stable at 5 ms steps (the arm and peg scenes take 2.5 ms: grasp outcomes differ at 5 ms);
+    the two agree for small deflections."""
     force_stiffness_N_per_m: list[float] = field(default_factory=lambda: [4000.0] * 3)
     """Translational stiffness along S's x, y, z [N/m]."""
     torque_stiffness_Nm_per_rad: list[float] = field(default_factory=lambda: [0.1] * 3)
@@ -590,17 +592,26 @@ def add_skin_compliance(plant: MultibodyPlant, instances: list[ModelInstanceInde
 
 def max_bushing_step_s(plant: MultibodyPlant, instances: list[ModelInstanceIndex],
                        config: SkinConfig, skin_body_name: str = "skin") -> float:
-    """Largest plant step [s] at which the explicit bushing stays stable: 1.5/ω, i.e. well
-    inside the undamped limit 2/ω, with ω the fastest of the skin's six spring-mass modes."""
+    """Largest plant step [s] at which the explicit bushing stays stable, with a 20% margin.
+
+    The plant applies the bushing's spring and damper from the step's start state
+    (symplectic Euler with explicit damping), stable for ω·dt < 2(√(1 + ζ²) − ζ) in each of
+    the skin's six spring-mass modes (ω = √(k/m), damping ratio ζ = d / (2√(k m))); 1.2 ms
+    for the defaults.
+    """
     context = plant.CreateDefaultContext()
-    omega = 0.0
+    limit = math.inf
     for instance in instances:
         M = plant.GetBodyByName(skin_body_name, instance).CalcSpatialInertiaInBodyFrame(context)
         mass, inertia = M.get_mass(), M.CalcRotationalInertia().get_moments()
-        for a in range(3):
-            omega = max(omega, math.sqrt(config.force_stiffness_N_per_m[a] / mass),
-                        math.sqrt(config.torque_stiffness_Nm_per_rad[a] / inertia[a]))
-    return 1.5 / omega if omega > 0 else math.inf
+        modes = [(config.force_stiffness_N_per_m[a], config.force_damping_Ns_per_m[a], mass)
+                 for a in range(3)]
+        modes += [(config.torque_stiffness_Nm_per_rad[a], config.torque_damping_Nms_per_rad[a],
+                   inertia[a]) for a in range(3)]
+        for k, d, m in modes:
+            omega, zeta = math.sqrt(k / m), d / (2.0 * math.sqrt(k * m))
+            limit = min(limit, 0.8 * 2.0 * (math.sqrt(1.0 + zeta * zeta) - zeta) / omega)
+    return limit
 
 
 @dataclass
