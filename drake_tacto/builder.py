@@ -148,7 +148,8 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
     modules = [TactileModuleHandles(name, _model_instance(plant, name, "modules", source))
                for name in scenario.modules]
     _check_modules(plant, modules, source)
-    add_skin_compliance(plant, [m.instance for m in modules], scenario.tactile.skin)
+    module_instances = [m.instance for m in modules]
+    add_skin_compliance(plant, module_instances, scenario.tactile.skin)
     arm = under = hand = obj = None
     if scenario.arm:
         arm = _model_instance(plant, scenario.arm.model, "arm.model", source)
@@ -171,7 +172,7 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
     plant.Finalize()
     _check_object(plant, obj, scenario.object_model, source)
     if modules and scenario.tactile.skin.compliance == "bushing":
-        limit = max_bushing_step_s(plant, [m.instance for m in modules], scenario.tactile.skin)
+        limit = max_bushing_step_s(plant, module_instances, scenario.tactile.skin)
         if scenario.time_step_s > limit:
             raise SceneError(
                 f"{source}: key 'time_step_s': {scenario.time_step_s} s is too long for "

@@ -17,6 +17,7 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import (
     FixedOffsetFrame,
+    Joint,
     JointActuator,
     JointActuatorIndex,
     LinearBushingRollPitchYaw,
@@ -99,7 +100,8 @@ def add_arm_position_control(builder: DiagramBuilder, plant: MultibodyPlant,
     return mux.get_input_port(0), mux.get_input_port(1), eff.get_output_port(), jaw.get_output_port()
 
 
-def _velocity_in_instance(plant: MultibodyPlant, instance: ModelInstanceIndex, joint) -> int:  # noqa: ANN001
+def _velocity_in_instance(plant: MultibodyPlant, instance: ModelInstanceIndex,
+                          joint: Joint) -> int:
     """Index of a one-dof joint's velocity within its instance's velocities (after Finalize())."""
     one_hot = np.zeros(plant.num_velocities())
     one_hot[joint.velocity_start()] = 1.0
