@@ -2,9 +2,9 @@
 # hovering above the 3D-printed cuboid. World frame: x north, y west, z up (table top z = 0).
 name: arm_cuboid
 # 2.5 ms plant steps with the skins' compliance as implicit springs (the explicit bushing
-# needs about 1 ms): grasp outcomes agree with 1 ms steps, at twice the speed (at 5 ms they
-# do not: BENCHMARKS.md). The sensors still sample at their own rates, interpolating the
-# physics between steps.
+# needs about 1 ms): grasp outcomes agree with 1 ms steps, at twice the speed (at 4 and 5 ms
+# the grasp differs: BENCHMARKS.md). The sensors still sample at their own rates,
+# interpolating the physics between steps.
 time_step_s: 0.0025
 contact_model: hydroelastic_with_fallback
 directives:

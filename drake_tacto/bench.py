@@ -22,9 +22,9 @@ from drake_tacto.simulate import build_driven_diagram
 SCENES = ("arm_cuboid", "gripper_cylinder")
 #: Measured beside the scenes, for reference: the arm scene with the settings its
 #: experiments used until 2026-12-14 (1 ms steps, the skins on explicit bushings), and with
-#: 5 ms steps (fast, but grasp outcomes differ: scripts/grasp_step_check.py).
+#: 4 ms steps (fast enough, but the grasp mechanics differ: scripts/grasp_step_check.py).
 REFERENCE = {"arm_cuboid@1ms_bushing": ("arm_cuboid", 0.001, "bushing"),
-             "arm_cuboid@5ms_springs": ("arm_cuboid", 0.005, "springs")}
+             "arm_cuboid@4ms_springs": ("arm_cuboid", 0.004, "springs")}
 
 
 def _scenario(name: str) -> Scenario:

@@ -136,7 +136,8 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(
         time_step=scenario.time_step_s, contact_model=scenario.contact_model,
-        discrete_contact_approximation="lagged"), builder)
+        discrete_contact_approximation=scenario.discrete_contact_approximation,
+        sap_near_rigid_threshold=scenario.sap_near_rigid_threshold), builder)
     parser = Parser(plant)
     parser.package_map().Add("drake_tacto", str(MODELS_DIR))
     try:

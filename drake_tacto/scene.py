@@ -119,6 +119,13 @@ class Scenario:
     """Discrete plant step [s]; the physics tick that the sensors sample."""
     contact_model: str = "hydroelastic_with_fallback"
     """Drake contact model: point, hydroelastic, hydroelastic_with_fallback."""
+    discrete_contact_approximation: str = "lagged"
+    """SAP's convex approximation of the contact problem: lagged (Drake's default: friction
+    limits from the last step's normal forces), similar or sap."""
+    sap_near_rigid_threshold: float = 1.0
+    """SAP's near-rigid threshold β (dimensionless, >= 0; Drake's default 1): the ``sap``
+    approximation caps a contact's stiffness at about 4π²m/(β²·dt²) for an effective mass
+    m; ``lagged`` and ``similar`` ignore it (measured: BENCHMARKS.md)."""
     object_model: str = ""
     """Model instance whose free-body pose is exported as ``object.state`` ('' for none)."""
     arm: ArmConfig | None = None
@@ -236,6 +243,12 @@ def _validate(s: Scenario, path: Path) -> None:
         raise SceneError(f"{path}: key 'directives' is required and must not be empty")
     if s.time_step_s <= 0:
         raise SceneError(f"{path}: key 'time_step_s' must be positive, got {s.time_step_s}")
+    if s.discrete_contact_approximation not in _APPROXIMATIONS:
+        raise SceneError(f"{path}: key 'discrete_contact_approximation' must be one of "
+                         f"{sorted(_APPROXIMATIONS)}, got {s.discrete_contact_approximation!r}")
+    if not (math.isfinite(s.sap_near_rigid_threshold) and s.sap_near_rigid_threshold >= 0):
+        raise SceneError(f"{path}: key 'sap_near_rigid_threshold' must be finite and >= 0, "
+                         f"got {s.sap_near_rigid_threshold}")
     if s.contact_model not in _CONTACT_MODELS:
         raise SceneError(f"{path}: key 'contact_model' must be one of "
                          f"{sorted(_CONTACT_MODELS)}, got {s.contact_model!r}")
@@ -270,6 +283,7 @@ def _validate(s: Scenario, path: Path) -> None:
 
 
 _CONTACT_MODELS = {"point", "hydroelastic", "hydroelastic_with_fallback"}
+_APPROXIMATIONS = {"lagged", "similar", "sap"}  # SAP only: the skins' springs need it
 
 
 def _lookup(s: Scenario, key: str) -> object:

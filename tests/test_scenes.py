@@ -88,6 +88,15 @@ def test_good_minimal_scene_loads(tmp_path):
     s = load_scenario(_write(tmp_path, GOOD))
     scene = build_scene(s, source="scene.yaml")
     assert scene.port_names()[1][:1] == ["plant.state"]
+    assert scene.plant.get_discrete_contact_approximation().name == "kLagged"
+    assert scene.plant.get_sap_near_rigid_threshold() == 1.0
+
+
+def test_scene_sets_the_contact_solver(tmp_path):
+    text = GOOD + "discrete_contact_approximation: similar\nsap_near_rigid_threshold: 0.5\n"
+    plant = build_scene(load_scenario(_write(tmp_path, text)), source="scene.yaml").plant
+    assert plant.get_discrete_contact_approximation().name == "kSimilar"
+    assert plant.get_sap_near_rigid_threshold() == 0.5
 
 
 @pytest.mark.parametrize("text, words", [
@@ -99,6 +108,9 @@ def test_good_minimal_scene_loads(tmp_path):
     (GOOD + "tactil: {}\n", ["scene.yaml", "tactil"]),
     (GOOD.replace("modules: [module]", "modules: [modul]"), ["scene.yaml", "modules", "modul"]),
     (GOOD + "contact_model: soft\n", ["scene.yaml", "contact_model", "soft"]),
+    (GOOD + "discrete_contact_approximation: tamsi\n",
+     ["scene.yaml", "discrete_contact_approximation", "tamsi"]),
+    (GOOD + "sap_near_rigid_threshold: -1\n", ["scene.yaml", "sap_near_rigid_threshold", "-1"]),
     (GOOD + "profiles: [{port: arm.q_cmd, t_s: [1, 0], values: [[0], [1]]}]\n",
      ["scene.yaml", "profiles", "t_s"]),
     # Optional sections are checked as strictly as the required ones.

@@ -5,7 +5,7 @@ import pytest
 from conftest import run, scenario, window
 from pydrake.common.eigen_geometry import Quaternion
 from pydrake.common.schema import Rotation
-from pydrake.math import RotationMatrix
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.systems.analysis import Simulator
 
 from drake_tacto.builder import build_scene
@@ -308,3 +308,40 @@ def test_both_skin_compliances_deflect_by_load_over_stiffness(compliance, time_s
     p_RS, _ = _skin_deflection(compliance, time_step_s, weight_kg=None, sideways=True)
     assert np.linalg.norm(p_RS) == pytest.approx(skin_kg * GRAVITY_M_S2 / k, rel=0.02)
     assert abs(p_RS[2]) < 1e-3 * np.linalg.norm(p_RS)
+
+
+def _rocking_cuboid(time_step_s: float, compliance: str) -> tuple[np.ndarray, np.ndarray]:
+    """The arm scene's cuboid released 4° tilted on one edge: (tilt [rad], |ω| [rad/s]) every 5 ms."""
+    s = scenario("arm_cuboid", time_step_s=time_step_s, profiles=[])
+    s.tactile.skin.compliance = compliance
+    diagram, scene = build_driven_diagram(s, sensors=False)
+    sim = Simulator(diagram)
+    plant, cuboid = scene.plant, scene.instances["cuboid"]
+    pc = plant.GetMyMutableContextFromRoot(sim.get_mutable_context())
+    tilt = np.radians(4.0)
+    z = 0.030 * np.cos(tilt) + 0.015 * np.sin(tilt) + 0.0005  # lowest edge 0.5 mm up
+    plant.SetFreeBodyPose(pc, plant.GetBodyByName("body", cuboid),
+                          RigidTransform(RollPitchYaw(tilt, 0.0, 0.0), [0.16, 0.0, z]))
+    sim.Initialize()
+    tilts, rates = [], []
+    for k in range(1, 81):
+        sim.AdvanceTo(0.005 * k)
+        q, v = plant.GetPositions(pc, cuboid), plant.GetVelocities(pc, cuboid)
+        w, x, y, _ = q[:4] / np.linalg.norm(q[:4])
+        tilts.append(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0)))
+        rates.append(np.linalg.norm(v[:3]))
+    return np.array(tilts), np.array(rates)
+
+
+def test_cuboid_released_tilted_settles_at_the_scene_step_as_at_1ms():
+    # Flat-on-flat contact at a step too long for its stiffness wobbles between the edges
+    # (Drake's "discrete contact instabilities"; without the cuboid's hydroelastic margin it
+    # kept rocking for 0.3-0.6 s at 1 ms and never settled at 2.5 or 4 ms, and the grasp
+    # task knocked it over more often: BENCHMARKS.md).
+    s = scenario("arm_cuboid")
+    for time_step_s, compliance in ((0.001, "bushing"), (s.time_step_s, "springs")):
+        tilt, rate = _rocking_cuboid(time_step_s, compliance)
+        assert tilt[0] > np.radians(3.0), "released tilted"
+        assert tilt[-20:].max() < np.radians(0.05) and rate[-20:].max() < 0.01, (
+            f"{time_step_s} s: still moving after 0.3 s (tilt {np.degrees(tilt[-1]):.2f}°, "
+            f"|ω| {rate[-1]:.3f} rad/s)")

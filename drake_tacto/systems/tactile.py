@@ -139,7 +139,7 @@ class SkinConfig:
     past :func:`max_bushing_step_s`, 1.2 ms for the defaults; `gripper_cylinder` and
     `module_press` use 1 ms). ``"springs"``: the same stiffness and damping as nine compliant distance
     constraints (three per axis, see :func:`skin_springs`) that SAP integrates implicitly,
-    stable at 5 ms steps (the arm and peg scenes take 2.5 ms: grasp outcomes differ at 5 ms);
+    stable at 5 ms steps (the arm and peg scenes take 2.5 ms: the grasp differs at 4–5 ms);
     the two agree for small deflections."""
     force_stiffness_N_per_m: list[float] = field(default_factory=lambda: [4000.0] * 3)
     """Translational stiffness along S's x, y, z [N/m]."""
