@@ -5,7 +5,8 @@ instructions (deterministic, unlike wall time on a shared machine):
     callgrind_annotate --inclusive=yes cg.full.0.45 | grep -m1 'Simulator<double>::AdvanceTo'
 
 The per-tick cost is the difference of two durations (0.45 s and 0.05 s) over 400 ticks;
-``bare`` builds the plant and controllers only, ``full`` adds every sensing system.
+``bare`` builds the plant and controllers only, ``full`` adds every sensing system. A scene
+without an arm (``gripper_cylinder``) runs its own input profiles instead of fixed commands.
 """
 
 import sys
@@ -15,15 +16,21 @@ from pydrake.systems.analysis import Simulator
 from drake_tacto import DIAGRAMS_DIR
 from drake_tacto.builder import build_scene
 from drake_tacto.scene import load_scenario
+from drake_tacto.simulate import build_driven_diagram
 
 if __name__ == "__main__":
     variant, duration = sys.argv[1], float(sys.argv[2])
     scene_name = sys.argv[3] if len(sys.argv) > 3 else "arm_cuboid"
     scenario = load_scenario(DIAGRAMS_DIR / f"{scene_name}.yaml")
-    scene = build_scene(scenario, sensors=variant == "full")
-    simulator = Simulator(scene.diagram)
-    context = simulator.get_mutable_context()
-    scene.diagram.GetInputPort("arm.q_cmd").FixValue(context, scenario.arm.home_q_rad)
-    scene.diagram.GetInputPort("gripper.q_cmd").FixValue(context, [scenario.arm.home_gripper_m])
+    if scenario.arm is None:
+        diagram, _ = build_driven_diagram(scenario, sensors=variant == "full")
+        simulator = Simulator(diagram)
+    else:
+        scene = build_scene(scenario, sensors=variant == "full")
+        simulator = Simulator(scene.diagram)
+        context = simulator.get_mutable_context()
+        scene.diagram.GetInputPort("arm.q_cmd").FixValue(context, scenario.arm.home_q_rad)
+        scene.diagram.GetInputPort("gripper.q_cmd").FixValue(context,
+                                                             [scenario.arm.home_gripper_m])
     simulator.Initialize()
     simulator.AdvanceTo(duration)
