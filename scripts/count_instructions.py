@@ -4,7 +4,8 @@ instructions (deterministic, unlike wall time on a shared machine):
     valgrind --tool=callgrind --callgrind-out-file=cg.full.0.45 python scripts/count_instructions.py full 0.45
     callgrind_annotate --inclusive=yes cg.full.0.45 | grep -m1 'Simulator<double>::AdvanceTo'
 
-The per-tick cost is the difference of two durations (0.45 s and 0.05 s) over 400 ticks;
+The per-tick cost is the difference of two durations (0.45 s and 0.05 s) over the ticks
+between them (0.4 s / ``time_step_s``: 400 at 1 ms, 160 at 2.5 ms);
 ``bare`` builds the plant and controllers only, ``full`` adds every sensing system. A scene
 without an arm (``gripper_cylinder``) runs its own input profiles instead of fixed commands.
 """
