@@ -79,10 +79,8 @@ def first_attempts(variant: tuple[str, ...],
     """(outcome, observation, cuboid tilt [rad]) of one first attempt per camera error [m],
     noise-free."""
     with tempfile.TemporaryDirectory() as tmp:
-        path = scene_variant(Path(tmp), *variant)
-        text = path.read_text().replace("skin: {", "noise_free: true\n  skin: {")
-        path.write_text(text)
-        env = make_env({"scene": str(path), "error_std_m": 0.0, "object_jitter_m": 0.0})
+        env = make_env({"scene": str(scene_variant(Path(tmp), *variant)), "error_std_m": 0.0,
+                        "object_jitter_m": 0.0, "sensor_noise": False})
         config = env.unwrapped.task.config
         rows = []
         for error in errors_m:
