@@ -47,8 +47,10 @@ OBJECTS: dict[str, float] = {"cylinder_57": 0.057, "cylinder_65": 0.065, "cylind
 class OperatorConfig:
     """The operator's randomised yaw moves about the grasped object's axis."""
 
-    amplitude_rad: float = 0.35
-    """Largest turn away from the rest angle [rad] (the thesis' labels spread ±0.3–0.4)."""
+    amplitude_rad: float = 0.45
+    """Largest turn away from the rest angle [rad]. Chosen so that the labels' standard
+    deviation matches the thesis' (about 0.18 rad, from its window-40 MSE and R²); the
+    object lags the hand, so 0.35 gave 0.139 rad."""
     move_s: list[float] = field(default_factory=lambda: [0.8, 2.5])
     """Range of one move's duration [s]."""
     pause_s: list[float] = field(default_factory=lambda: [0.1, 1.2])
