@@ -2,6 +2,7 @@
 reads."""
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -52,3 +53,18 @@ def read_json_mapping(path: str | os.PathLike[str], keys: tuple[str, ...] = ()) 
         if key not in data:
             raise ValueError(f"{path}: missing key {key!r}")
     return data
+
+
+def sha256_hex(data: bytes) -> str:
+    """Hex SHA-256 digest of ``data``."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def check_weights_digest(path: Path, sidecar: Path, expected: object) -> None:
+    """ValueError when ``path``'s bytes do not have the digest its sidecar recorded
+    (``expected``; None: a sidecar from before digests, not checked)."""
+    if expected is None:
+        return
+    if sha256_hex(path.read_bytes()) != expected:
+        raise ValueError(f"{path}: its bytes do not match the digest 'weights_sha256' in "
+                         f"{sidecar}; the pair was not written together (an interrupted save?)")

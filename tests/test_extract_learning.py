@@ -134,6 +134,9 @@ def test_pretraining_lowers_its_loss_and_round_trips(tmp_path):
     sidecar.write_text(json.dumps({**meta, "net_arch": [8, 4]}))
     with pytest.raises(ValueError, match=r"net\.safetensors: weights do not fit .*\[8, 4\]"):
         load_pretrained(path)
+    sidecar.write_text(json.dumps({**meta, "weights_sha256": "0" * 64}))  # another save's
+    with pytest.raises(ValueError, match=r"net\.safetensors: its bytes do not match the digest"):
+        load_pretrained(path)
     sidecar.write_text("{")
     with pytest.raises(ValueError, match=r"net\.json: not valid JSON"):
         load_pretrained(path)
@@ -306,9 +309,18 @@ def test_teleoperation_records_each_key_press(tmp_path):
     assert demo.t_s[1] > demo.t_s[0] and demo.p_WE_m[1, 2] > demo.p_WE_m[0, 2]
 
 
-def test_training_writes_checkpoints_and_resumes(tmp_path):
+def test_training_writes_checkpoints_and_resumes(tmp_path, monkeypatch):
+    from drake_tacto.envs.extract import PegExtractionTask
     from drake_tacto.learning.extract_train import train
 
+    episodes: list[tuple[int, tuple[float, float]]] = []  # each reset's sensor seed and error
+    original_reset = PegExtractionTask.reset
+
+    def recording_reset(self, simulator, context, np_random):
+        original_reset(self, simulator, context, np_random)
+        episodes.append((self.sensor_seed, self.grasp_error_m))
+
+    monkeypatch.setattr(PegExtractionTask, "reset", recording_reset)
     torch.set_num_threads(1)
     model, tracker = train("vertical", pretrained=None, total_timesteps=24, seed=0,
                            out_dir=tmp_path, checkpoint_every=12, progress=False)
@@ -321,9 +333,13 @@ def test_training_writes_checkpoints_and_resumes(tmp_path):
     obs = model.observation_space.sample()
     np.testing.assert_allclose(back.q_net(back.q_net.obs_to_tensor(obs)[0]).detach().numpy(),
                                model.q_net(model.q_net.obs_to_tensor(obs)[0]).detach().numpy())
+    first_run = list(episodes)
+    episodes.clear()
     resumed, _ = train("vertical", pretrained=None, total_timesteps=36, seed=0,
                        out_dir=tmp_path, resume=True, checkpoint_every=12, progress=False)
     assert resumed.num_timesteps == 36 and resumed.replay_buffer.size() > 24  # buffer kept
+    # The resumed run draws new episodes; it does not replay the first run's.
+    assert episodes and not set(episodes) & set(first_run)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train("vertical", pretrained=None, total_timesteps=4, seed=0,
               out_dir=tmp_path / "empty", resume=True, progress=False)

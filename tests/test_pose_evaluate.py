@@ -186,6 +186,7 @@ def test_window_sweep_outputs(dataset, tmp_path):
     # on unseen labels.
     saved = json.loads(sidecar_path(tmp_path / "models" / "lstm_w10.safetensors").read_text())
     assert saved["extra"]["train_spans_s"]
+    assert saved["extra"]["alignment"] == dataclasses.asdict(TINY.alignment)
     for name in [
         "config.json", "alignment.csv", "cv_results.csv", "loss_history.csv",
         "window_sweep.md", "window_sweep.csv", "model_comparison.md", "model_comparison.csv",
@@ -194,6 +195,14 @@ def test_window_sweep_outputs(dataset, tmp_path):
     ]:  # fmt: skip
         assert (tmp_path / name).is_file(), name
     assert read_config(tmp_path / "config.json") == TINY
+    stored = json.loads((tmp_path / "config.json").read_text())
+    bad = tmp_path / "bad_config.json"
+    bad.write_text(json.dumps({**stored, "config": {**stored["config"], "windowz": [5]}}))
+    with pytest.raises(ValueError, match=r"bad_config\.json: key 'config': .*windowz"):
+        read_config(bad)
+    bad.write_text(json.dumps({k: v for k, v in stored.items() if k != "config"}))
+    with pytest.raises(ValueError, match=r"bad_config\.json: missing key 'config'"):
+        read_config(bad)
     md = (tmp_path / "window_sweep.md").read_text()
     assert "| Window | MAE | MSE | R² | EXP |" in md and " ± " in md
     assert "## LSTM: LSTM 8-4, dense 4" in md
@@ -350,3 +359,24 @@ def test_ridge_tuned_under_inner_selection_chooses_without_the_validation_block(
                                   .predict(inner_val.gather()) - inner_val.y))
                 for a in config.ridge_alphas}
         assert fit.ridge_alpha == min(maes, key=maes.get)
+
+
+def test_a_model_is_scored_with_the_alignment_it_was_trained_with(dataset, tmp_path):
+    from drake_tacto.learning.pose.align import AlignmentConfig
+    from drake_tacto.learning.pose.models import stored_alignment
+
+    config = dataclasses.replace(TINY, alignment=AlignmentConfig(reference_module=1))
+    report = train_model(dataset, tmp_path / "gru.safetensors", kind="gru", window=10,
+                         config=config, device="cpu", progress=False)
+    assert stored_alignment(report.model_path) == config.alignment
+    result = evaluate_model(report.model_path, dataset)
+    every = make_windows(load_runs(dataset, EvalConfig(alignment=config.alignment)), 10)
+    y_pred = load_model(report.model_path).predict(every.gather())
+    assert result.metrics == regression_metrics(every.y, y_pred)
+    default = evaluate_model(report.model_path, dataset, config=EvalConfig())
+    assert default.metrics != result.metrics  # module 0's rows are other rows
+
+
+def test_only_a_recurrent_model_can_teach():
+    with pytest.raises(ValueError, match="teacher must be one of .*'ridge'"):
+        EvalConfig(distill_kind="lstm", compare_models=("lstm", "ridge"), teacher="ridge")

@@ -130,6 +130,31 @@ def test_csv_missing_column(tmp_path, record):
         import_csv_run(tmp_path)
 
 
+def test_csv_bad_values_name_the_file_and_line(tmp_path, record):
+    src = _csv_run(tmp_path, record)
+    lines = (src / "pressure.csv").read_text().splitlines()
+    t, _, counts = lines[3].split(",")
+    (src / "pressure.csv").write_text("\n".join([*lines[:3], f"{t},abc,{counts}", *lines[4:]]))
+    with pytest.raises(ValueError, match=r"pressure\.csv: .*'abc'.*row 2.*line k \+ 2"):
+        import_csv_run(src)
+
+    def fractional_module(p):
+        p = p.copy()
+        p[6, 1] = 0.5
+        return p
+
+    with pytest.raises(ValueError, match=r"pressure\.csv: column 'module' .* line 8 holds 0\.5"):
+        import_csv_run(_csv_run(tmp_path, record, fractional_module))
+
+    def out_of_range(p):  # a code the 10-bit barometer cannot give
+        p = p.copy()
+        p[3, 2] = 1500.0
+        return p
+
+    with pytest.raises(ValueError, match=r"m0/baro/counts' holds 1500\.0 at sample 3, outside"):
+        import_csv_run(_csv_run(tmp_path, record, out_of_range))
+
+
 def _stamp(types, t):
     sec = int(np.floor(t))
     return types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))

@@ -108,9 +108,24 @@ def test_wrong_shape_names_file_and_tensor(tmp_path, windows):
         load_model(path)
 
 
+def test_weights_and_sidecar_from_different_saves_are_refused(tmp_path, windows):
+    first, _ = fit_model(_spec("ridge", windows), windows)
+    path = save_model(tmp_path / "m.safetensors", first)
+    old_sidecar = sidecar_path(path).read_text()
+    second, _ = fit_model(_spec("ridge", windows), windows.select(np.arange(len(windows) // 2)))
+    save_model(path, second)
+    sidecar_path(path).write_text(old_sidecar)  # as if the save stopped between its renames
+    with pytest.raises(ValueError, match=r"m\.safetensors: its bytes do not match the digest"):
+        load_model(path)
+
+
 def test_missing_and_extra_tensors(tmp_path, windows):
     model, _ = fit_model(_spec("ridge", windows), windows)
     path = save_model(tmp_path / "m.safetensors", model)
+    # A hand-made pair (no digest in the sidecar) still gets its tensors checked.
+    info = json.loads(sidecar_path(path).read_text())
+    del info["weights_sha256"]
+    sidecar_path(path).write_text(json.dumps(info))
     tensors = safetensors.torch.load_file(path)
     safetensors.torch.save_file({k: v for k, v in tensors.items() if k != "intercept"}, path)
     with pytest.raises(ValueError, match=r"m\.safetensors: tensor 'intercept' is missing"):

@@ -345,3 +345,25 @@ def test_cuboid_released_tilted_settles_at_the_scene_step_as_at_1ms():
         assert tilt[-20:].max() < np.radians(0.05) and rate[-20:].max() < 0.01, (
             f"{time_step_s} s: still moving after 0.3 s (tilt {np.degrees(tilt[-1]):.2f}°, "
             f"|ω| {rate[-1]:.3f} rad/s)")
+
+
+def test_a_chip_frame_off_the_skin_axes_is_refused():
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
+    from pydrake.multibody.tree import FixedOffsetFrame
+    from pydrake.systems.framework import DiagramBuilder
+
+    from drake_tacto import MODELS_DIR
+    from drake_tacto.systems.tactile import TactileConfig, TactileModuleHandles, add_tactile_sensors
+
+    builder = DiagramBuilder()
+    plant, _ = AddMultibodyPlantSceneGraph(builder, time_step=0.001)
+    (instance,) = Parser(plant).AddModels(str(MODELS_DIR / "sdf" / "tactile_module.sdf"))
+    skin = plant.GetBodyByName("skin", instance)
+    plant.AddFrame(FixedOffsetFrame("chip_turned", skin.body_frame(),
+                                    RigidTransform(RollPitchYaw(0.0, 0.0, 0.3), [0, 0, 0.003])))
+    plant.Finalize()
+    handles = TactileModuleHandles("m", instance, chip_frame_name="chip_turned")
+    with pytest.raises(ValueError, match=r"module 'm': frame 'chip_turned' must be fixed to body "
+                                         r"'skin' without rotation .*rpy \[0\.0, 0\.0, 0\.3\]"):
+        add_tactile_sensors(builder, plant, [handles], TactileConfig())

@@ -46,11 +46,11 @@ from typing import Any
 import numpy as np
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 from stable_baselines3.common.torch_layers import create_mlp
 
 from drake_tacto.envs.extract import OBS_SIZE
-from drake_tacto.io import read_json_mapping, write_atomically
+from drake_tacto.io import check_weights_digest, read_json_mapping, sha256_hex, write_atomically
 from drake_tacto.learning.extract_demos import Demonstration
 from drake_tacto.learning.extract_motion import ACTIONS
 
@@ -190,10 +190,10 @@ def save_pretrained(result: PretrainResult, path: str | Path) -> Path:
     """Write ``<path>.safetensors`` and ``<path>.json`` atomically; returns the weights path."""
     path = Path(path).with_suffix(".safetensors")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file({k: v.contiguous() for k, v in result.net.state_dict().items()}, str(tmp))
-    tmp.replace(path)
+    data = save({k: v.contiguous() for k, v in result.net.state_dict().items()})
+    write_atomically(path, data)
     meta = {"obs_size": result.net.obs_size, "n_actions": result.net.n_actions,
+            "weights_sha256": sha256_hex(data),
             "net_arch": list(result.net.net_arch), "actions": list(ACTIONS),
             "losses": result.losses, "accuracy": result.accuracy,
             "n_samples": result.n_samples, "pegs": result.pegs}
@@ -215,6 +215,7 @@ def load_pretrained(path: str | Path) -> PretrainNet:
                          f"{list(ACTIONS)}")
     meta = read_json_mapping(sidecar, ("obs_size", "n_actions", "net_arch"))
     net = PretrainNet(meta["obs_size"], meta["n_actions"], tuple(meta["net_arch"]))
+    check_weights_digest(path, sidecar, meta.get("weights_sha256"))
     try:
         net.load_state_dict(load_file(str(path)))
     except (RuntimeError, OSError, SafetensorError) as err:

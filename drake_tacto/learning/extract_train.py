@@ -188,6 +188,9 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
         buf = ckpts[-1].with_name(ckpts[-1].stem.replace("dqn_", "dqn_replay_buffer_") + ".npz")
         if buf.is_file():
             load_replay_buffer(model, buf)
+        # Loading re-applies the first run's seed (SB3's _setup_model); a resumed run must
+        # draw fresh episodes and exploration, so offset the seed by the steps done.
+        model.set_random_seed(seed + model.num_timesteps)
     if model is None:
         model = make_dqn(env, pretrained=pretrained, total_timesteps=total_timesteps, seed=seed,
                          settings=settings, tensorboard_log=str(out / "tb"))

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
-from pydrake.math import RigidTransform
+from pydrake.math import RollPitchYaw
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import LinearBushingRollPitchYaw, ModelInstanceIndex
 from pydrake.systems.framework import (
@@ -641,8 +641,15 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
     for mod in modules:
         skin = plant.GetBodyByName(mod.skin_body_name, mod.instance)
         chip = plant.GetFrameByName(mod.chip_frame_name, mod.instance)
-        X_BS = chip.GetFixedPoseInBodyFrame() if chip.body().index() == skin.index() \
-            else RigidTransform()
+        X_BS = chip.GetFixedPoseInBodyFrame()
+        # The kernel reads the magnetometer in the skin body's axes (the pose it logs), so
+        # the chip must ride on the skin with the skin's orientation.
+        if chip.body().index() != skin.index() or not X_BS.rotation().IsExactlyIdentity():
+            raise ValueError(
+                f"module {mod.name!r}: frame {mod.chip_frame_name!r} must be fixed to body "
+                f"{mod.skin_body_name!r} without rotation (it is on {chip.body().name()!r}, "
+                f"rpy {RollPitchYaw(X_BS.rotation()).vector().round(6).tolist()})"
+            )
         acc = builder.AddNamedSystem(f"{mod.name}.accelerometer",
                                      Accelerometer(skin, X_BS, gravity))
         gyro = builder.AddNamedSystem(f"{mod.name}.gyroscope", Gyroscope(skin, X_BS))

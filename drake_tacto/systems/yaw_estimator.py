@@ -118,13 +118,16 @@ class _ModelNetwork:
 def add_online_yaw_estimator(builder: DiagramBuilder, marg_samples: OutputPort,
                              baro_samples: OutputPort, *, model: object, sensors: object,
                              label_rate_hz: float = 29.95, lag_s: float | None = None,
+                             reference_module: int = 0,
                              ) -> tuple[FeatureWindow, LearnedPolicySystem]:
     """Wire :class:`FeatureWindow` and the model (in a LearnedPolicySystem) to the streams.
 
     ``model`` is a trained :class:`~drake_tacto.learning.pose.models.YawModel`; ``sensors``
     the scene's :class:`~drake_tacto.systems.tactile.TactileSensorBank`. The policy's
     ``action`` output is the yaw estimate [rad] for the window's label time, ``lag_s``
-    (default: two sensor periods + 10 ms) behind the simulation time.
+    (default: two sensor periods + 10 ms) behind the simulation time. ``reference_module``:
+    the module whose barometer samples define the rows, as in the model's training
+    alignment (:func:`~drake_tacto.learning.pose.models.stored_alignment`).
     """
     window = model.spec.window
     n_features = model.spec.n_features
@@ -137,7 +140,7 @@ def add_online_yaw_estimator(builder: DiagramBuilder, marg_samples: OutputPort,
     features = builder.AddNamedSystem("yaw.features", FeatureWindow(
         marg_layout=sensors.marg_layout, baro_layout=sensors.baro_layout,
         update_period_s=sensors.update_period_s, window=window, label_rate_hz=label_rate_hz,
-        lag_s=lag_s))
+        lag_s=lag_s, reference_module=reference_module))
     builder.Connect(marg_samples, features.get_input_port(0))
     builder.Connect(baro_samples, features.get_input_port(1))
     policy = builder.AddNamedSystem("yaw.estimator", LearnedPolicySystem(

@@ -38,7 +38,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.model is not None:
         result = evaluate_model(args.model, args.dataset, args.out)
         print(json.dumps({"all labels (training runs included)": result.metrics,
-                          "labels the model was not trained on": result.metrics_unseen},
+                          "labels outside the training spans (for a `pose train` model on "
+                          "its dataset: the validation block that chose its epoch)":
+                              result.metrics_unseen},
                          indent=2))
         if result.trained_on is None:
             print("(the model's sidecar does not list its training labels)")

@@ -12,7 +12,8 @@ Keys (``F`` camera frames, ``Nb`` barometer and ``Nm`` MARG samples of module ``
     camera/yaw_rad          (F,)    top-view object angle [rad], clockwise from the camera
                                     x axis; pi/2 (90 deg) at rest
     m{i}/baro/t_s           (Nb,)   barometer sample times [s], strictly increasing
-    m{i}/baro/counts        (Nb,)   MPL115A2 10-bit ADC code (0..1023, stored as float)
+    m{i}/baro/counts        (Nb,)   MPL115A2 10-bit ADC code (0..1023, stored as float;
+                                    imported pressures in kPa map to fractional codes)
     m{i}/marg/t_s           (Nm,)   MARG sample times [s], strictly increasing
     m{i}/marg/acc_m_s2      (Nm, 3) accelerometer [m/s²], MARG chip frame C
     m{i}/marg/gyro_rad_s    (Nm, 3) gyroscope [rad/s], frame C
@@ -50,6 +51,8 @@ SOURCES = ("sim", "real")
 META_KEY = "meta_json"
 CAMERA_T_KEY = "camera/t_s"
 CAMERA_YAW_KEY = "camera/yaw_rad"
+BARO_MAX_COUNTS = 1023.0
+"""Largest 10-bit barometer code."""
 
 #: ModuleStreams field -> (key suffix under ``m{i}/``, trailing shape, timeline field).
 MODULE_STREAMS: dict[str, tuple[str, tuple[int, ...], str]] = {
@@ -135,6 +138,15 @@ def _check_stream(
     return arr
 
 
+def _check_counts(source: str, key: str, counts: np.ndarray) -> None:
+    """Barometer codes must lie in the 10-bit range."""
+    bad = (counts < 0) | (counts > BARO_MAX_COUNTS)
+    if bad.any():
+        index = int(np.argmax(bad))
+        raise RunFormatError(f"{source}: key '{key}' holds {float(counts[index])!r} at sample {index}, "
+                             f"outside the 10-bit code range 0..{BARO_MAX_COUNTS:g}")
+
+
 def _check_timeline(source: str, key: str, t_s: np.ndarray) -> None:
     """Timestamps must be strictly increasing."""
     steps = np.diff(t_s)
@@ -178,6 +190,8 @@ def validate_record(record: RunRecord, source: str = "<record>") -> RunRecord:
         for stream, (_, trailing, timeline) in MODULE_STREAMS.items():
             key = module_key(i, stream)
             checked[key] = _check_stream(source, key, arrays[key], trailing)
+            if stream == "baro_counts":
+                _check_counts(source, key, checked[key])
             if stream == timeline:
                 _check_timeline(source, key, checked[key])
             else:

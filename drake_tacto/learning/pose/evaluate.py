@@ -23,7 +23,6 @@ last fold's first-iteration model of each compared model.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 from collections.abc import Sequence
@@ -61,6 +60,7 @@ from drake_tacto.learning.pose.models import (
     resolve_device,
     save_model,
     sidecar_path,
+    stored_alignment,
     window_mae,
 )
 from drake_tacto.learning.pose.windows import WindowSet, make_windows
@@ -150,6 +150,8 @@ class EvalConfig:
             raise ValueError(
                 f"teacher {self.teacher!r} is not one of compare_models {self.compare_models}"
             )
+        if self.teacher not in RECURRENT_KINDS:  # one teacher per fold and iteration
+            raise ValueError(f"teacher must be one of {RECURRENT_KINDS}, got {self.teacher!r}")
         if self.distill_stride < 1:
             raise ValueError(f"distill_stride must be a positive row count, got {self.distill_stride}")
 
@@ -197,8 +199,8 @@ class EvalConfig:
 
     @classmethod
     def profile(cls, name: str) -> EvalConfig:
-        """``"full"`` (the thesis protocol), ``"cpu"`` (about an hour on one CPU core, on the
-        full dataset) or ``"quick"`` (minutes on two CPU cores)."""
+        """``"full"`` (the thesis protocol), ``"cpu"`` (about two hours on one CPU core, on
+        the full dataset) or ``"quick"`` (minutes on two CPU cores)."""
         if name not in PROFILES:
             raise ValueError(f"unknown profile {name!r}, expected one of {sorted(PROFILES)}")
         return PROFILES[name]
@@ -685,7 +687,8 @@ def run_window_sweep(
                 path.parent.mkdir(exist_ok=True)
                 last = rolling_folds(windows, config.n_splits)[result.final_fit.fold]
                 extra = {**meta, "fold": result.final_fit.fold, "metrics": result.final_fit.metrics,
-                         "train_spans_s": label_spans(windows.select(last.train))}
+                         "train_spans_s": label_spans(windows.select(last.train)),
+                         "alignment": dataclasses.asdict(config.alignment)}
                 files.append(save_model(path, result.final_model, extra=extra))
         if window == config.compare_window:
             files.append(
@@ -729,8 +732,9 @@ def train_model(
     progress: bool = True,
     teacher_path: str | os.PathLike[str] | None = None,
 ) -> TrainReport:
-    """Train one model on every block but the last of the rolling split, select its best
-    epoch on the last block, and save it to ``model_path`` (``.safetensors`` + ``.json``).
+    """Train one model on every block but the last of the rolling split, choose its epoch as
+    ``config.epoch_selection`` says (by default the best on the last block), score it on
+    the last block, and save it to ``model_path`` (``.safetensors`` + ``.json``).
 
     Sizes and optimiser settings come from ``config`` (default: the named ``profile``).
     ``kind`` may be the configuration's distilled name (``"lstm_distilled"``): that
@@ -786,7 +790,7 @@ def train_model(
         Path(dataset_dir), runs, profile=profile, device=device, seed=seed, metrics=metrics,
         best_epoch=history.best_epoch, config=config.to_dict(),
         teacher=None if teacher_path is None else str(teacher_path),
-        train_spans_s=spans,
+        train_spans_s=spans, alignment=dataclasses.asdict(config.alignment),
     )  # fmt: skip
     path = save_model(model_path, model.to("cpu"), extra=extra)
     return TrainReport(path, metrics, history, len(train), len(val))
@@ -815,7 +819,8 @@ def in_spans(windows: WindowSet, spans: dict[str, list[float]]) -> np.ndarray:
 @dataclass
 class EvaluationResult:
     """Scores of a saved model on a dataset: over every label (training runs included),
-    over the runs it was not trained on (``None`` when its sidecar does not say), per run."""
+    over the labels outside its training spans (``None`` when its sidecar does not say),
+    per run."""
 
     metrics: dict[str, float]
     per_run: dict[str, dict[str, float]]
@@ -823,7 +828,9 @@ class EvaluationResult:
     files: list[Path] = field(default_factory=list)
     metrics_unseen: dict[str, float] | None = None
     """Scores on the labels outside the model's training spans (its sidecar's
-    ``train_spans_s``); None when the sidecar does not say."""
+    ``train_spans_s``); None when the sidecar does not say. For a ``pose train`` model on
+    its own dataset these are its validation block, which chose its epoch (optimistic, as
+    the thesis protocol's scores are), plus the windows purged at the block's edge."""
     trained_on: list[str] | None = None
     """Runs with training labels."""
 
@@ -836,11 +843,13 @@ def evaluate_model(
     config: EvalConfig | None = None,
 ) -> EvaluationResult:
     """Score a saved model on every label of a dataset (alignment and run order from
-    ``config``), and apart on the labels it was not trained on (outside the training spans
-    its sidecar lists). With ``out_dir``: ``metrics.json``, ``predictions.csv``, ``predictions.png``."""
+    ``config``; by default the alignment the model was trained with, from its sidecar), and
+    apart on the labels it was not trained on (outside the training spans its sidecar
+    lists). With ``out_dir``: ``metrics.json``, ``predictions.csv``, ``predictions.png``."""
     model = load_model(model_path)
     spans = read_json_mapping(sidecar_path(model_path)).get("extra", {}).get("train_spans_s")
-    config = config or EvalConfig()
+    if config is None:
+        config = EvalConfig(alignment=stored_alignment(model_path) or AlignmentConfig())
     runs = load_runs(dataset_dir, dataclasses.replace(config, max_runs=None))
     windows = make_windows(runs, model.spec.window)
     if model.feature_names and windows.feature_names != model.feature_names:
@@ -865,7 +874,7 @@ def evaluate_model(
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         summary = {"model": str(model_path), "metrics_all_labels": result.metrics,
-                   "metrics_unseen_runs": unseen, "trained_on": trained_on, "per_run": per_run}
+                   "metrics_outside_training_spans": unseen, "trained_on": trained_on, "per_run": per_run}
         result.files = [
             report.write_json(out_dir / "metrics.json", summary),
             report.write_predictions_csv(out_dir / "predictions.csv", windows, y_pred),
@@ -877,5 +886,14 @@ def evaluate_model(
 
 
 def read_config(path: str | os.PathLike[str]) -> EvalConfig:
-    """The :class:`EvalConfig` stored in a sweep's ``config.json``."""
-    return EvalConfig.from_dict(json.loads(Path(path).read_text())["config"])
+    """The :class:`EvalConfig` stored in a sweep's ``config.json``; ValueError naming the
+    file and the key on a bad one."""
+    stored = read_json_mapping(path, ("config",))["config"]
+    if not isinstance(stored, dict):
+        raise ValueError(f"{path}: key 'config' must be a JSON object, got {stored!r}")
+    try:
+        return EvalConfig.from_dict(stored)
+    except TypeError as err:  # an unknown or missing field
+        raise ValueError(f"{path}: key 'config': {err}") from None
+    except ValueError as err:
+        raise ValueError(f"{path}: key 'config': {err}") from None

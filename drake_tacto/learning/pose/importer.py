@@ -154,9 +154,12 @@ def _read_csv(path: Path, columns: Sequence[str]) -> dict[str, np.ndarray]:
     missing = [c for c in columns if c not in header]
     if missing:
         raise ValueError(f"{path}: missing column '{missing[0]}' (header: {', '.join(header)})")
-    data = np.loadtxt(
-        path, delimiter=",", skiprows=1, ndmin=2, usecols=[header.index(c) for c in columns]
-    )
+    try:
+        data = np.loadtxt(
+            path, delimiter=",", skiprows=1, ndmin=2, usecols=[header.index(c) for c in columns]
+        )
+    except ValueError as err:  # numpy counts rows from 0 after the header: row k is line k+2
+        raise ValueError(f"{path}: {err} (row k of the data is line k + 2 of the file)") from None
     return {c: data[:, k] for k, c in enumerate(columns)}
 
 
@@ -164,8 +167,11 @@ def _per_module(
     path: Path, table: dict[str, np.ndarray], value_cols: Sequence[str]
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     module = table["module"]
-    if np.any(module != np.round(module)) or np.any(module < 0):
-        raise ValueError(f"{path}: column 'module' must hold module indices 0, 1, ...")
+    bad = (module != np.round(module)) | (module < 0) | ~np.isfinite(module)
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise ValueError(f"{path}: column 'module' must hold module indices 0, 1, ...; "
+                         f"line {k + 2} holds {float(module[k])!r}")
     n = int(module.max()) + 1 if len(module) else 0
     values = np.column_stack([table[c] for c in value_cols])
     return [(table["t_s"][module == i], values[module == i]) for i in range(n)]

@@ -16,8 +16,9 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Context, LeafSystem
 
 from drake_tacto.io import atomic_write, write_atomically
+from drake_tacto.learning.pose.align import AlignmentConfig
 from drake_tacto.learning.pose.generate import OBJECTS, GenerateConfig, build_rig, camera_labels
-from drake_tacto.learning.pose.models import load_model
+from drake_tacto.learning.pose.models import load_model, stored_alignment
 from drake_tacto.simulate import frame_camera
 from drake_tacto.systems.yaw_estimator import add_online_yaw_estimator
 
@@ -76,7 +77,8 @@ def run_live(model_path: str | Path, *, object_name: str = "cylinder_65", durati
     features, policy = add_online_yaw_estimator(
         rig.builder, rig.scene_system.GetOutputPort("marg_samples"),
         rig.scene_system.GetOutputPort("baro_samples"), model=model, sensors=rig.scene.sensors,
-        label_rate_hz=config.camera.rate_hz)
+        label_rate_hz=config.camera.rate_hz,
+        reference_module=(stored_alignment(model_path) or AlignmentConfig()).reference_module)
     if meshcat is not None:
         plant = rig.scene.plant
         body = plant.GetBodyByName("body", rig.scene.instances[rig.scene.scenario.object_model])

@@ -46,7 +46,8 @@ from threadpoolctl import threadpool_limits
 from torch import nn
 from tqdm.auto import tqdm
 
-from drake_tacto.io import atomic_write, read_json_mapping
+from drake_tacto.io import atomic_write, check_weights_digest, read_json_mapping, sha256_hex
+from drake_tacto.learning.pose.align import AlignmentConfig
 from drake_tacto.learning.pose.windows import Standardizer, WindowSet
 
 RECURRENT_KINDS = ("lstm", "gru")
@@ -530,11 +531,26 @@ def save_model(
         "format_version": MODEL_FORMAT_VERSION,
         "spec": model.spec.to_dict(),
         "feature_names": list(model.feature_names),
+        "weights_sha256": sha256_hex(data),
         "extra": extra or {},
     }
+    # Two renames: the digest tells load_model when a crash between them left a mixed pair.
     atomic_write(path, lambda f: f.write(data))
     atomic_write(sidecar_path(path), lambda f: f.write(json.dumps(sidecar, indent=2).encode()))
     return path
+
+
+def stored_alignment(path: str | os.PathLike[str]) -> AlignmentConfig | None:
+    """The alignment a saved model was trained with (its sidecar's ``extra.alignment``);
+    None for a sidecar that does not say."""
+    sidecar = sidecar_path(path)
+    stored = read_json_mapping(sidecar).get("extra", {}).get("alignment")
+    if stored is None:
+        return None
+    try:
+        return AlignmentConfig(**stored)
+    except TypeError as err:
+        raise ValueError(f"{sidecar}: key 'extra.alignment' is not an alignment ({err})") from None
 
 
 def load_model(path: str | os.PathLike[str]) -> YawModel:
@@ -559,6 +575,9 @@ def load_model(path: str | os.PathLike[str]) -> YawModel:
         raise ValueError(f"{sidecar}: key 'spec' does not describe a model ({err})") from None
     expected = {k: tuple(v.shape) for k, v in model.weight_tensors().items()}
     expected |= {"standardizer.mean": (n,), "standardizer.std": (n,)}
+    if not path.is_file():
+        raise ValueError(f"{path}: model weights not found")
+    check_weights_digest(path, sidecar, info.get("weights_sha256"))
     try:
         tensors = safetensors.torch.load_file(path)
     except safetensors.SafetensorError as err:
