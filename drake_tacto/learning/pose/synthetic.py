@@ -1,7 +1,7 @@
 """Toy runs in the run format, for tests and smoke runs of the pipeline.
 
 This is **not** a model of the gripper: the yaw is a sum of slow sinusoids around 90°
-(±0.3 rad, the thesis' label spread), and each module's channels are smooth nonlinear
+(at most ±0.35 rad), and each module's channels are smooth nonlinear
 functions of the yaw and its rate plus noise, on jittered clocks at the thesis' rates.
 The Drake simulation generates the real synthetic datasets.
 """
