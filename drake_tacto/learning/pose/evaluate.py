@@ -893,7 +893,5 @@ def read_config(path: str | os.PathLike[str]) -> EvalConfig:
         raise ValueError(f"{path}: key 'config' must be a JSON object, got {stored!r}")
     try:
         return EvalConfig.from_dict(stored)
-    except TypeError as err:  # an unknown or missing field
-        raise ValueError(f"{path}: key 'config': {err}") from None
-    except ValueError as err:
+    except (TypeError, ValueError) as err:  # an unknown or missing field, a bad value
         raise ValueError(f"{path}: key 'config': {err}") from None

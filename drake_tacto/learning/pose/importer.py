@@ -49,12 +49,17 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from drake_tacto.learning.pose.align import nearest_index
-from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, validate_record
+from drake_tacto.learning.pose.dataset import (
+    BARO_MAX_COUNTS,
+    ModuleStreams,
+    RunRecord,
+    validate_record,
+)
 
 #: MPL115A2 transfer function: P [kPa] = 50 + counts * 65 / 1023 (datasheet).
 MPL115A2_KPA_MIN = 50.0
 MPL115A2_KPA_SPAN = 65.0
-MPL115A2_MAX_COUNTS = 1023.0
+MPL115A2_MAX_COUNTS = BARO_MAX_COUNTS
 GAUSS_PER_TESLA = 1e4
 
 
