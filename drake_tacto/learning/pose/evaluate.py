@@ -849,7 +849,7 @@ def evaluate_model(
     model = load_model(model_path)
     spans = read_json_mapping(sidecar_path(model_path)).get("extra", {}).get("train_spans_s")
     if config is None:
-        config = EvalConfig(alignment=stored_alignment(model_path) or AlignmentConfig())
+        config = EvalConfig(alignment=stored_alignment(model_path))
     runs = load_runs(dataset_dir, dataclasses.replace(config, max_runs=None))
     windows = make_windows(runs, model.spec.window)
     if model.feature_names and windows.feature_names != model.feature_names:

@@ -16,7 +16,6 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Context, LeafSystem
 
 from drake_tacto.io import atomic_write, write_atomically
-from drake_tacto.learning.pose.align import AlignmentConfig
 from drake_tacto.learning.pose.generate import OBJECTS, GenerateConfig, build_rig, camera_labels
 from drake_tacto.learning.pose.models import load_model, stored_alignment
 from drake_tacto.simulate import frame_camera
@@ -78,7 +77,7 @@ def run_live(model_path: str | Path, *, object_name: str = "cylinder_65", durati
         rig.builder, rig.scene_system.GetOutputPort("marg_samples"),
         rig.scene_system.GetOutputPort("baro_samples"), model=model, sensors=rig.scene.sensors,
         label_rate_hz=config.camera.rate_hz,
-        reference_module=(stored_alignment(model_path) or AlignmentConfig()).reference_module)
+        reference_module=stored_alignment(model_path).reference_module)
     if meshcat is not None:
         plant = rig.scene.plant
         body = plant.GetBodyByName("body", rig.scene.instances[rig.scene.scenario.object_model])

@@ -540,13 +540,13 @@ def save_model(
     return path
 
 
-def stored_alignment(path: str | os.PathLike[str]) -> AlignmentConfig | None:
+def stored_alignment(path: str | os.PathLike[str]) -> AlignmentConfig:
     """The alignment a saved model was trained with (its sidecar's ``extra.alignment``);
-    None for a sidecar that does not say."""
+    the default alignment for a sidecar that does not say."""
     sidecar = sidecar_path(path)
     stored = read_json_mapping(sidecar).get("extra", {}).get("alignment")
     if stored is None:
-        return None
+        return AlignmentConfig()
     try:
         return AlignmentConfig(**stored)
     except TypeError as err:
