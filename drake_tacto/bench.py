@@ -6,6 +6,7 @@ by other work on a shared machine, as timeit does), the median is reported besid
 the ``sim`` section of BENCHMARKS.md (other sections are left alone).
 """
 
+import math
 import os
 import platform
 import statistics
@@ -105,6 +106,10 @@ def replace_section(path: Path, name: str, body: str) -> None:
 def run_benchmarks(*, duration_s: float = 3.0, repeats: int = 3,
                    out: str | Path = "BENCHMARKS.md") -> dict[str, dict[str, float]]:
     """Measure and write the table; returns {scene: {"bare": rtf, "full": rtf, ...}}."""
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"bench: --duration must be positive and finite, got {duration_s}")
+    if repeats < 1:
+        raise ValueError(f"bench: --repeats must be at least 1, got {repeats}")
     load = os.getloadavg()[0]
     pinned = hasattr(os, "sched_setaffinity")
     if pinned:

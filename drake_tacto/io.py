@@ -68,3 +68,36 @@ def check_weights_digest(path: Path, sidecar: Path, expected: object) -> None:
     if sha256_hex(path.read_bytes()) != expected:
         raise ValueError(f"{path}: its bytes do not match the digest 'weights_sha256' in "
                          f"{sidecar}; the pair was not written together (an interrupted save?)")
+
+
+def set_aside(folder: str | os.PathLike[str], names: tuple[str, ...]) -> Path | None:
+    """Move the entries ``names`` of ``folder`` that exist into a new ``folder/replaced-<k>``
+    (the first free k) and return it; None when there was nothing to move.
+
+    A fresh training run uses this so that an earlier run's checkpoints and logs are kept
+    but can no longer be resumed or appended to by mistake.
+    """
+    folder = Path(folder)
+    present = [folder / n for n in names if (folder / n).exists()]
+    if not present:
+        return None
+    k = 0
+    while (folder / f"replaced-{k}").exists():
+        k += 1
+    target = folder / f"replaced-{k}"
+    target.mkdir()
+    for path in present:
+        os.replace(path, target / path.name)
+    return target
+
+
+def open_npz(path: str | os.PathLike[str]) -> Any:
+    """``np.load(path, allow_pickle=False)`` that must give an npz archive (use it in a
+    ``with``); ValueError naming the file for anything else, e.g. a single ``.npy`` array."""
+    import numpy as np
+
+    loaded = np.load(path, allow_pickle=False)
+    if not isinstance(loaded, np.lib.npyio.NpzFile):
+        raise ValueError(f"{path}: not an npz archive (it holds a single "
+                         f"{type(loaded).__name__})")
+    return loaded

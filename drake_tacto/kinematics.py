@@ -30,16 +30,16 @@ def solve_arm_ik(plant: MultibodyPlant, arm: ModelInstanceIndex, p_WE: np.ndarra
     """
     p_WE = np.asarray(p_WE, dtype=float)
     context = plant.CreateDefaultContext()
-    base = plant.GetFrameByName("link1", arm)
-    p_WB = base.CalcPoseInWorld(context).translation()
-    yaw = np.arctan2(p_WE[1] - p_WB[1], p_WE[0] - p_WB[0] - 0.012)
+    # The yaw is about joint1's axis, wherever the base is placed.
+    p_WJ = plant.GetJointByName("joint1", arm).frame_on_parent().CalcPoseInWorld(
+        context).translation()
+    yaw = np.arctan2(p_WE[1] - p_WJ[1], p_WE[0] - p_WJ[0])
     R_WE = RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeYRotation(pitch_rad)
     ik = InverseKinematics(plant, context, with_joint_limits=True)
     frame = plant.GetFrameByName(END_EFFECTOR, arm)
     ik.AddPositionConstraint(frame, [0, 0, 0], plant.world_frame(),
                              p_WE - position_tol_m, p_WE + position_tol_m)
     ik.AddOrientationConstraint(frame, RotationMatrix(), plant.world_frame(), R_WE, angle_tol_rad)
-    q0 = plant.GetPositions(context).copy()
     arm_q0 = plant.GetPositions(context, arm)
     if q_seed is not None:
         arm_q0[:4] = q_seed

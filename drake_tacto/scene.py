@@ -12,6 +12,7 @@ or a wrong type is an error that names the file and the key.
 import copy
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.parsing import ModelDirective
 
-from drake_tacto.systems.tactile import MAX_SEED, SKIN_COMPLIANCES, TactileConfig
+from drake_tacto.systems.tactile import MAX_RATE_SPREAD, MAX_SEED, SKIN_COMPLIANCES, TactileConfig
 
 
 @dataclass
@@ -56,9 +57,10 @@ class UnderactuatedGripperConfig:
 class OperatorConfig:
     """An external "operator" hand that turns a held object about the vertical axis.
 
-    A light body on a vertical revolute joint above the object's default position follows
-    the commanded yaw with a PD actuator, and is coupled to the object by a torsional linear
-    bushing (a human grip: stiff in yaw, loose in translation).
+    A 0.5 kg "hand" body on a vertical revolute joint through the object's default position
+    (shifted by ``axis_offset_m``) follows the commanded yaw with a PD actuator, and is
+    coupled to the object by a linear bushing (a human grip: stiff in yaw, loose in
+    translation).
     """
 
     body: str = "body"
@@ -180,6 +182,11 @@ class _AnyTagLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+# YAML 1.2 floats, as Drake's loader reads them: PyYAML (YAML 1.1) reads 1e-3 as a string.
+_AnyTagLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
 _AnyTagLoader.add_multi_constructor(
     "!", lambda loader, suffix, node: loader.construct_mapping(node)
     if isinstance(node, yaml.MappingNode) else loader.construct_scalar(node))
@@ -220,6 +227,8 @@ def _check_value(value: object, hint: object, key: str, path: Path) -> None:
     elif hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise SceneError(f"{path}: key '{key}' must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise SceneError(f"{path}: key '{key}' must be a finite number, got {value!r}")
     elif hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise SceneError(f"{path}: key '{key}' must be an integer, got {value!r}")
@@ -337,8 +346,13 @@ def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
             for a in range(3)), "must be positive along x, y, z where the torsional damping about "
             "z, x, y is (the springs carry both)"))
     for sensor, cfg in (("barometer", baro), ("marg", marg)):
-        rules.append((f"tactile.{sensor}.jitter_s", 0 <= cfg.jitter_s < 0.25 / cfg.rate_hz
-                      if cfg.rate_hz > 0 else True, "must be in [0, a quarter sample period)"))
+        # Each module's rate is drawn as rate_hz·(1 + rate_spread·z), z standard normal.
+        rules.append((f"tactile.{sensor}.rate_spread", cfg.rate_spread <= MAX_RATE_SPREAD,
+                      f"must be at most {MAX_RATE_SPREAD}"))
+        shortest_s = 0.25 / (cfg.rate_hz * (1 + 4 * cfg.rate_spread)) if cfg.rate_hz > 0 else 1.0
+        rules.append((f"tactile.{sensor}.jitter_s", 0 <= cfg.jitter_s < shortest_s,
+                      "must be in [0, a quarter of the shortest sample period, "
+                      f"1 / (4 rate_hz (1 + 4 rate_spread)) = {shortest_s:.3g} s)"))
         for f in dataclasses.fields(cfg):
             if f.name.endswith(("noise_kPa", "spread_kPa", "rate_spread", "_noise_m_s2",
                                 "_bias_m_s2", "_noise_rad_s", "_bias_rad_s", "_noise_gauss",

@@ -1,5 +1,6 @@
 """Simulate a scene file: input profiles in, Meshcat HTML replay and Diagram picture out."""
 
+import math
 import shutil
 import subprocess
 import time
@@ -126,8 +127,8 @@ def simulate(scenario: Scenario, *, duration_s: float | None = None, seed: int =
              ) -> tuple[SimulationSummary, Simulator, Scene]:
     """Run a scene; optionally record a self-contained HTML replay and write the SVG picture."""
     duration = scenario.duration_s if duration_s is None else float(duration_s)
-    if duration <= 0:
-        raise ValueError(f"duration must be positive, got {duration}")
+    if not (math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be positive and finite, got {duration}")
     meshcat = Meshcat() if html is not None else None
     diagram, scene = build_driven_diagram(scenario, meshcat=meshcat, seed=seed, source=source)
     if svg is not None:

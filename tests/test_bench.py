@@ -38,3 +38,14 @@ def test_segment_costs_count_the_contacts():
     # Held and lifted: both skins on the cuboid, which has left the table.
     assert with_cuboid[-1]["surfaces"] == 2
     assert all(r["wall_s"] > 0 for r in with_cuboid + without)
+
+
+def test_bench_refuses_bad_options_before_measuring(tmp_path):
+    import pytest
+
+    out = tmp_path / "BENCHMARKS.md"
+    with pytest.raises(ValueError, match="--repeats must be at least 1, got 0"):
+        run_benchmarks(duration_s=0.05, repeats=0, out=out)
+    with pytest.raises(ValueError, match="--duration must be positive and finite, got 0"):
+        run_benchmarks(duration_s=0.0, repeats=1, out=out)
+    assert not out.exists()

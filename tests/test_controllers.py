@@ -6,7 +6,8 @@ import pytest
 from conftest import scenario
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource
+from pydrake.systems.primitives import LogVectorOutput, TrajectorySource
+from pydrake.trajectories import PiecewisePolynomial
 
 from drake_tacto.builder import build_scene
 from drake_tacto.scene import InputProfile
@@ -14,25 +15,53 @@ from drake_tacto.simulate import build_driven_diagram
 from drake_tacto.systems.controllers import PressureGraspController
 
 
-@pytest.mark.parametrize("close_time_s", [0.0, 0.2])
-def test_pressure_grasp_closes_even_before_the_first_barometer_block(close_time_s):
+def _grasp_tensions(yaw_rad, duration_s, **controller):
+    """The gripper closing on the cylinder under pressure feedback while the operator follows
+    ``yaw_rad`` (a trajectory [rad]); the tensions [N] every 10 ms."""
     scene = build_scene(scenario("gripper_cylinder", noise_free=True))
     builder = DiagramBuilder()
     inner = builder.AddSystem(scene.diagram)
     bank = scene.sensors
     grasp = builder.AddSystem(PressureGraspController(
         baro_layout=bank.baro_layout, fingers=[0, 0, 1, 1],
-        update_period_s=bank.update_period_s, close_time_s=close_time_s))
+        update_period_s=bank.update_period_s, **controller))
     builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port())
     builder.Connect(grasp.get_output_port(), inner.GetInputPort("gripper.tension_N"))
-    builder.Connect(builder.AddSystem(ConstantVectorSource([0.0])).get_output_port(),
+    builder.Connect(builder.AddSystem(TrajectorySource(yaw_rad)).get_output_port(),
                     inner.GetInputPort("operator.yaw_rad"))
-    diagram = builder.Build()
-    sim = Simulator(diagram)
-    sim.AdvanceTo(0.6)
-    tension = grasp.get_output_port().Eval(grasp.GetMyContextFromRoot(sim.get_context()))
+    log = LogVectorOutput(grasp.get_output_port(), builder, 0.01)
+    sim = Simulator(builder.Build())
+    sim.AdvanceTo(duration_s)
+    result = log.FindLog(sim.get_context())
+    return result.sample_times(), result.data()
+
+
+@pytest.mark.parametrize("close_time_s", [0.0, 0.2])
+def test_pressure_grasp_closes_even_before_the_first_barometer_block(close_time_s):
+    still = PiecewisePolynomial(np.zeros((1, 1)))
+    _, tension = _grasp_tensions(still, 0.6, close_time_s=close_time_s)
     # Both fingers pull: the grasp closed on the cylinder, regardless of the start time.
-    assert np.all(tension > 1.0), tension
+    assert np.all(tension[:, -1] > 1.0), tension[:, -1]
+
+
+def _grasp_tensions_while_turning(hold_from_s):
+    """Tensions [N] every 10 ms while the operator turns the held cylinder from 0.5 s."""
+    turn = PiecewisePolynomial.FirstOrderHold([0.0, 0.5, 0.9, 1.2], [[0.0, 0.0, 0.3, 0.3]])
+    return _grasp_tensions(turn, 1.2, hold_from_s=hold_from_s)
+
+
+def test_pressure_grasp_holds_its_tensions_from_hold_time():
+    t, held = _grasp_tensions_while_turning(hold_from_s=0.5)
+    _, regulated = _grasp_tensions_while_turning(hold_from_s=None)
+    late = t > 0.51
+    assert np.all(held[:, late] > 1.0)  # the grasp had closed before the hold
+    assert np.ptp(held[:, late], axis=1).max() == 0.0
+    # Without the hold the loop re-balances the turned grasp.
+    assert np.ptp(regulated[:, late], axis=1).max() > 0.5, np.ptp(regulated[:, late], axis=1)
+    with pytest.raises(ValueError, match="hold_from_s"):
+        PressureGraspController(baro_layout=build_scene(scenario("gripper_cylinder")).sensors
+                                .baro_layout, fingers=[0, 0, 1, 1], update_period_s=0.0025,
+                                close_time_s=0.2, hold_from_s=0.1)
 
 
 def _arm_step(q_step_rad: np.ndarray, duration_s: float):

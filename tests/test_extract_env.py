@@ -221,7 +221,9 @@ def test_registered_env_passes_the_checker():
     from gymnasium.utils.env_checker import check_env
 
     env = gym.make("drake_tacto/PegExtraction-v0", peg="vertical")
-    assert env.spec.max_episode_steps == 40
+    from drake_tacto.learning.extract_train import MAX_EPISODE_STEPS
+
+    assert env.spec.max_episode_steps == MAX_EPISODE_STEPS == 40
     check_env(env.unwrapped, skip_render_check=True)
     obs_a, _ = env.reset(seed=3)
     obs_b, _ = env.reset(seed=3)

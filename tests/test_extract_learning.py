@@ -91,6 +91,10 @@ def _write_raw(path, **changes):
     ({"format": np.array("something/else")}, "format", "expected"),
     ({"orientation_deg": np.array("abc")}, "orientation_deg", "a number"),
     ({"seed": np.array(1.5)}, "seed", "an integer"),
+    ({"source": np.array("dream")}, "source", "not one of"),
+    ({"action_names": np.array(["a", "b"])}, "action_names", "vocabulary"),
+    ({"keys": None}, "keys", "missing"),
+    ({"keys": np.array(["x"] * 12)}, "keys", "key code"),
 ])
 def test_bad_demonstration_files_give_clear_errors(tmp_path, changes, key, text):
     path = _write_raw(tmp_path / "bad.npz", **changes)
@@ -343,6 +347,21 @@ def test_training_writes_checkpoints_and_resumes(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         train("vertical", pretrained=None, total_timesteps=4, seed=0,
               out_dir=tmp_path / "empty", resume=True, progress=False)
+    # A model file without its buffer is never resumed from: the newest complete pair is.
+    from drake_tacto.learning.extract_train import latest_complete_checkpoint
+
+    ckpts = tmp_path / "checkpoints"
+    (ckpts / "dqn_replay_buffer_36_steps.npz").unlink()
+    assert latest_complete_checkpoint(ckpts).name == "dqn_24_steps.zip"
+    for buffer in ckpts.glob("dqn_replay_buffer_*.npz"):
+        buffer.unlink()
+    with pytest.raises(FileNotFoundError, match="replay buffer"):
+        latest_complete_checkpoint(ckpts)
+    # A fresh run into the folder keeps the earlier checkpoints, out of a resume's way.
+    train("vertical", pretrained=None, total_timesteps=4, seed=0, out_dir=tmp_path,
+          checkpoint_every=4, progress=False)
+    assert (tmp_path / "replaced-0" / "checkpoints" / "dqn_36_steps.zip").is_file()
+    assert sorted(p.name for p in ckpts.glob("*.zip")) == ["dqn_4_steps.zip"]
 
 
 def test_results_table_goes_to_the_benchmarks_extract_section(tmp_path):

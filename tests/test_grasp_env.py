@@ -37,7 +37,7 @@ def obs_of(baro=(1.0, 1.0), tilt=(0.0, 0.0)):
 def test_checkers(env):
     gym_check_env(env.unwrapped, skip_render_check=True)
     sb3_check_env(env.unwrapped)
-    assert env.spec.max_episode_steps == 50
+    assert env.spec.max_episode_steps == grasp_module.MAX_EPISODE_STEPS == 50
 
 
 @pytest.mark.parametrize("obs, held, guard, expected", [

@@ -47,13 +47,33 @@ def test_short_ppo_run_and_resume(run_dir):
     # Episodes logged after the checkpoint (lost in a crash) are dropped: they run again.
     episodes = run_dir / "episodes.csv"
     header, *rows = episodes.read_text().splitlines()
-    episodes.write_text("\n".join([header, *rows, "99,0,0.0,1,0,after the checkpoint"]) + "\n")
+    # ... and so is a line that a crash cut short (no newline after it).
+    episodes.write_text("\n".join([header, *rows, "99,0,0.0,1,0,after the checkpoint",
+                                   "4,0,-0."]))
     summary = train(cfg, run_dir)  # resumes from ppo_8_steps.zip
     assert summary["resumed_from"].endswith("ppo_8_steps.zip")
     assert summary["attempts"] == 12
-    steps = [int(line.split(",")[0]) for line in episodes.read_text().splitlines()[1:]]
+    lines = episodes.read_text().splitlines()[1:]
+    assert all(len(line.split(",")) == 6 for line in lines), lines
+    steps = [int(line.split(",")[0]) for line in lines]
     assert 99 not in steps and steps == sorted(steps)
+    # The resumed run re-seeded torch with seed + attempts done (not the first run's seed).
+    import torch
+    assert torch.initial_seed() == cfg.seed + 8
     assert summary["wall_time_total_s"] >= sidecar["wall_time_total_s"] + summary["wall_time_s"] - 0.2
+
+
+def test_fresh_run_sets_an_earlier_run_aside(tmp_path):
+    cfg = TrainConfig(total_timesteps=4, n_envs=1, n_steps=4, batch_size=4, n_epochs=1,
+                      checkpoint_every=4)
+    train(cfg, tmp_path)
+    first = (tmp_path / "episodes.csv").read_text()
+    summary = train(cfg, tmp_path, resume=False)
+    assert summary["resumed_from"] is None
+    # The earlier run is kept whole, where a later resume cannot pick it up.
+    assert (tmp_path / "replaced-0" / "episodes.csv").read_text() == first
+    assert (tmp_path / "replaced-0" / "checkpoints" / "ppo_4_steps.zip").is_file()
+    assert latest_checkpoint(tmp_path).parent == tmp_path / "checkpoints"
 
 
 def test_bad_checkpoints(run_dir, tmp_path):
@@ -148,3 +168,29 @@ def test_train_cli_smoke_run_writes_a_loadable_model(tmp_path):
     assert used["env_kwargs"] == {"error_std_m": 0.025} and used["n_steps"] == 8
     model = load_model(out / "final_model.zip")
     assert model.num_timesteps == 16
+
+
+def test_evaluate_reuses_only_results_of_the_same_settings(tmp_path, monkeypatch):
+    from drake_tacto.cli import main
+    from drake_tacto.learning import grasp_eval
+
+    calls = []
+
+    def fake_evaluate(methods, seeds, **kwargs):  # stands in for the episodes, not for Drake
+        calls.append(kwargs["env_kwargs"])
+        return {m: [{"seed": s, "success": True, "attempts": 2} for s in seeds]
+                for m in methods}
+
+    monkeypatch.setattr(grasp_eval, "evaluate", fake_evaluate)
+    out = tmp_path / "evaluation.md"
+    base = ["grasp", "evaluate", "--methods", "camera", "--episodes", "2", "--out", str(out)]
+    assert main(base) == 0
+    stored = json.loads(out.with_suffix(".json").read_text())
+    assert stored["env_kwargs"] == {} and [r["seed"] for r in stored["results"]["camera"]] == [
+        100000, 100001]
+    assert main(base + ["--reuse"]) == 0
+    assert len(calls) == 1  # same seeds and settings: reused
+    assert main(base + ["--reuse", "--error-std-m", "0.05"]) == 0
+    assert calls[-1] == {"error_std_m": 0.05}  # other settings: evaluated again
+    assert json.loads(out.with_suffix(".json").read_text())["env_kwargs"] == {
+        "error_std_m": 0.05}

@@ -9,6 +9,7 @@ from drake_tacto.learning.pose import dataset
 from drake_tacto.learning.pose.dataset import (
     FORMAT_VERSION,
     RunFormatError,
+    RunRecord,
     read_run,
     run_keys,
     write_run,
@@ -146,3 +147,16 @@ def test_truncated_run_file_is_named(tmp_path, record):
         read_run(path)
     with pytest.raises(RunFormatError, match=r"nowhere\.npz: run file not found"):
         read_run(tmp_path / "nowhere.npz")
+
+
+def test_a_single_array_named_npz_and_non_json_meta_are_named(tmp_path, record):
+    fake = tmp_path / "array.npz"
+    with fake.open("wb") as f:
+        np.save(f, np.zeros(3))
+    with pytest.raises(RunFormatError, match=r"array\.npz: .*not an npz archive"):
+        read_run(fake)
+    bad = RunRecord(record.camera_t_s, record.camera_yaw_rad, record.modules,
+                    {**record.meta, "seed": np.int64(3)})
+    with pytest.raises(RunFormatError, match=r"run\.npz: key 'meta_json': meta must be plain JSON"):
+        write_run(tmp_path / "run.npz", bad)
+    assert not (tmp_path / "run.npz").exists()

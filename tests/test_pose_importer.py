@@ -81,8 +81,8 @@ def test_csv_round_trip(tmp_path, record):
     _assert_same_run(read_run(write_run(tmp_path / "run.npz", back)), record, atol=1e-6)
 
 
-def _csv_run(tmp_path, record, pressure_rows=None):
-    """The run as CSV files; ``pressure_rows`` edits the pressure table first."""
+def _csv_run(tmp_path, record, pressure_rows=None, mag_rows=None):
+    """The run as CSV files; ``pressure_rows`` and ``mag_rows`` edit those tables first."""
     table = {"pressure": [], "imu": [], "mag": []}
     for i, m in enumerate(record.modules):
         n, k = len(m.baro_t_s), len(m.marg_t_s)
@@ -95,7 +95,10 @@ def _csv_run(tmp_path, record, pressure_rows=None):
     _write_csv(tmp_path / "pressure.csv", ["t_s", "module", "counts"], pressure)
     _write_csv(tmp_path / "imu.csv", ["t_s", "module", "ax", "ay", "az", "gx", "gy", "gz"],
                np.vstack(table["imu"]))
-    _write_csv(tmp_path / "mag.csv", ["t_s", "module", "mx", "my", "mz"], np.vstack(table["mag"]))
+    mag = np.vstack(table["mag"])
+    if mag_rows is not None:
+        mag = mag_rows(mag)
+    _write_csv(tmp_path / "mag.csv", ["t_s", "module", "mx", "my", "mz"], mag)
     _write_csv(tmp_path / "angle.csv", ["t_s", "yaw_rad"],
                np.column_stack([record.camera_t_s, record.camera_yaw_rad]))
     return tmp_path
@@ -122,6 +125,21 @@ def test_backwards_or_nan_timestamps_are_errors_unless_reordered(tmp_path, recor
 
     with pytest.raises(ValueError, match=r"module 0 pressure: timestamp of sample 4 is nan"):
         import_csv_run(_csv_run(tmp_path, record, nan_time), reorder=True)
+
+
+def test_magnetometer_is_merged_only_within_its_gap_limit(tmp_path, record):
+    # Every other magnetometer sample: merged, and the offsets are reported.
+    back = import_csv_run(_csv_run(tmp_path, record, mag_rows=lambda m: m[::2]))
+    dt = np.median(np.diff(record.modules[0].marg_t_s))
+    for mean_s, max_s in back.meta["mag_offset_s"]:
+        assert 0.2 * dt < mean_s < dt and max_s == pytest.approx(dt, rel=0.5)
+    # Module 1's magnetometer stops after 0.1 s: its later IMU samples have no partner.
+    with pytest.raises(ValueError, match=r"module 1 imu sample \d+ at .* no magnetometer "
+                                         r"sample within 0\.05 s"):
+        import_csv_run(_csv_run(tmp_path, record,
+                                mag_rows=lambda m: m[(m[:, 1] == 0) | (m[:, 0] < 0.1)]))
+    with pytest.raises(ValueError, match="meta key 'source' is 'sim'"):
+        import_csv_run(_csv_run(tmp_path, record), meta={"source": "sim"})
 
 
 def test_csv_missing_column(tmp_path, record):

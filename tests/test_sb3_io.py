@@ -16,6 +16,7 @@ from drake_tacto.learning.sb3_io import (
     load_replay_buffer,
     load_sb3,
     save_replay_buffer,
+    save_sb3,
 )
 
 
@@ -68,6 +69,23 @@ def test_dqn_round_trip_and_replay_buffer(tmp_path, no_unpickling):
     obs = np.array([[0.01, 0.2, -0.03, 0.1]], dtype=np.float32)
     assert back.predict(obs, deterministic=True)[0] == model.predict(obs, deterministic=True)[0]
     assert back.train_freq.frequency == 4
+
+
+def test_save_sb3_records_train_freq_and_the_loader_keeps_it(tmp_path, no_unpickling):
+    env = gym.make("CartPole-v1")
+    model = DQN("MlpPolicy", env, learning_starts=8, buffer_size=64, train_freq=(1, "episode"),
+                seed=0, policy_kwargs={"net_arch": [8]})
+    path = save_sb3(model, tmp_path / "dqn.zip")
+    back = load_sb3(DQN, path, env)
+    assert (back.train_freq.frequency, back.train_freq.unit.value) == (1, "episode")
+    with pytest.raises(CheckpointError, match=r"train_freq \(1, 'episode'\), asked to load "
+                                              r"with \(4, 'step'\)"):
+        load_sb3(DQN, path, env, train_freq=(4, "step"))
+    # A Box of another dtype is another space.
+    obs64 = gym.spaces.Box(env.observation_space.low.astype(np.float64),
+                           env.observation_space.high.astype(np.float64), dtype=np.float64)
+    with pytest.raises(CheckpointError, match="dtype float32, the environment's float64"):
+        load_sb3(DQN, path, observation_space=obs64, action_space=env.action_space)
 
 
 def test_unsafe_or_mismatched_files_are_refused(tmp_path):

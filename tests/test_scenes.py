@@ -92,6 +92,11 @@ def test_good_minimal_scene_loads(tmp_path):
     assert scene.plant.get_sap_near_rigid_threshold() == 1.0
 
 
+def test_exponent_floats_load_as_drake_reads_them(tmp_path):
+    s = load_scenario(_write(tmp_path, GOOD + "time_step_s: 1e-3\nduration_s: 2.5E-1\n"))
+    assert (s.time_step_s, s.duration_s) == (0.001, 0.25)
+
+
 def test_scene_sets_the_contact_solver(tmp_path):
     text = GOOD + "discrete_contact_approximation: similar\nsap_near_rigid_threshold: 0.5\n"
     plant = build_scene(load_scenario(_write(tmp_path, text)), source="scene.yaml").plant
@@ -146,6 +151,14 @@ def test_scene_sets_the_contact_solver(tmp_path):
     (GOOD + "time_step_s: 0.0015\n", ["scene.yaml", "time_step_s", "bushing", "1.2"]),
     (GOOD + "tactile: {skin: {torque_stiffness_Nm_per_rad: [.inf, 0.1, 0.1]}}\n",
      ["scene.yaml", "tactile.skin.torque_stiffness_Nm_per_rad", "finite"]),
+    (GOOD + "time_step_s: .nan\n", ["scene.yaml", "time_step_s", "finite"]),
+    (GOOD + "duration_s: .inf\n", ["scene.yaml", "duration_s", "finite"]),
+    (GOOD + "tactile: {update_period_s: .inf}\n", ["scene.yaml", "tactile.update_period_s"]),
+    # A spread that could draw a negative rate, and a jitter the spread's fastest rate forbids.
+    (GOOD + "tactile: {marg: {rate_spread: 0.5}}\n", ["scene.yaml", "tactile.marg.rate_spread",
+                                                     "at most 0.2"]),
+    (GOOD + "tactile: {marg: {rate_spread: 0.2, jitter_s: 2.0e-4}}\n",
+     ["scene.yaml", "tactile.marg.jitter_s", "shortest"]),
     # Parts that are not what their key says.
     (GOOD_TABLE.replace("modules: [module]", "modules: [table]"),
      ["scene.yaml", "modules", "'table'", "not a tactile module"]),

@@ -367,3 +367,30 @@ def test_a_chip_frame_off_the_skin_axes_is_refused():
     with pytest.raises(ValueError, match=r"module 'm': frame 'chip_turned' must be fixed to body "
                                          r"'skin' without rotation .*rpy \[0\.0, 0\.0, 0\.3\]"):
         add_tactile_sensors(builder, plant, [handles], TactileConfig())
+
+
+@pytest.mark.parametrize("name, duration_s", [("module_press", 0.5), ("arm_cuboid", 0.4)])
+def test_every_buffered_tick_is_the_plant_state_at_its_time(name, duration_s):
+    # The bank's update at m·P − h/2 must see, as tick i, the state after the plant step
+    # that ends at m·P − (N−1−i)·h: never the state one step earlier, never a stale block.
+    diagram, scene = build_driven_diagram(scenario(name, noise_free=True), seed=0)
+    sim = Simulator(diagram)
+    plant, bank = scene.plant, scene.sensors
+    plant_context = plant.GetMyContextFromRoot(sim.get_context())
+    bank_context = bank.GetMyContextFromRoot(sim.get_context())
+    h, n_ticks = plant.time_step(), bank.ticks_per_update
+    instance = scene.modules[0].instance
+    sim.Initialize()
+    states, checked = {}, 0
+    for k in range(round(duration_s / h)):
+        sim.AdvanceTo((k + 0.25) * h)  # between the step at k·h and the next
+        states[k + 1] = plant.GetPositionsAndVelocities(plant_context, instance).copy()
+        if (k + 1) % n_ticks == 0:
+            sim.AdvanceTo((k + 0.75) * h)  # just after the bank's update
+            ticks = bank.get_input_port(0).Eval(bank_context).reshape(
+                n_ticks, len(bank.module_names), -1)
+            for i in range(n_ticks):
+                np.testing.assert_array_equal(ticks[i, 0, :13], states[k + 1 - (n_ticks - 1 - i)],
+                                              err_msg=f"update ending at step {k + 1}, tick {i}")
+            checked += 1
+    assert checked >= 8 and len(np.unique([s[4:7].round(9).tobytes() for s in states.values()])) > 10

@@ -1,4 +1,8 @@
-"""Gymnasium environments of drake-tacto (registered on import)."""
+"""Gymnasium environments of drake-tacto (registered on import).
+
+The step limits repeat ``grasp.MAX_EPISODE_STEPS`` and ``extract_train.MAX_EPISODE_STEPS``
+as literals so that registering imports no Drake (a test checks that they agree).
+"""
 
 import gymnasium
 

@@ -73,8 +73,10 @@ knows the side and distance, so the "about 2 attempts" result is unreachable wit
 attempts); ``step_m=0.005`` restores the thesis value. ``info`` carries the ground truth
 (true position, error, object offset) for logging only; the observation never does.
 
-The first phase of every attempt is the move above the target, so "the arm moves above the
-estimate" of the reset happens at the start of the first attempt (from home).
+The first phase of every attempt is the move above the target (from home for the first
+one). Every attempt, the first included, applies the action it is given: the first target is
+the camera estimate moved by ``step_m`` times the first action, which a policy computes from
+the reset observation (no contact yet); an action of 0 starts at the estimate.
 """
 
 from __future__ import annotations
@@ -429,7 +431,7 @@ class GraspAttemptSequencer(LeafSystem):
     def _start_attempt(self, context: Context, mem: np.ndarray, cmd: np.ndarray) -> None:
         c = self.config
         a = float(np.clip(np.nan_to_num(self._action.Eval(context)[0]), -1.0, 1.0))
-        y = mem[_Y_TARGET] + c.step_m * a  # the first attempt starts at the estimate
+        y = mem[_Y_TARGET] + c.step_m * a  # from the estimate at the first attempt
         y = float(np.clip(y, mem[_Y_EST] - c.max_offset_m, mem[_Y_EST] + c.max_offset_m))
         y = float(np.clip(y, -c.workspace_y_m, c.workspace_y_m))
         mem[_Y_TARGET] = y

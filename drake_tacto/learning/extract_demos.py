@@ -48,7 +48,7 @@ from drake_tacto.envs.extract import (
     make_peg_extraction_env,
     unwrap_task,
 )
-from drake_tacto.io import write_atomically
+from drake_tacto.io import open_npz, write_atomically
 from drake_tacto.learning.extract_motion import ACTIONS, KEYS
 from drake_tacto.learning.extract_pegs import PEG_NAMES
 from drake_tacto.learning.extract_planner import ChannelPlanner, PlannerConfig
@@ -111,10 +111,11 @@ _SHAPES: dict[str, tuple[int | None, ...]] = {
     "delta_q": (None, 2, 4), "observation": (None, OBS_SIZE),
 }
 _SCALARS = ("format", "peg", "orientation_deg", "source", "seed", "success")
+SOURCES = ("scripted", "teleop")
 
 
 def _validate(a: dict[str, np.ndarray], name: str) -> None:
-    for key in (*_SCALARS, "action_names", "actions", *_SHAPES):
+    for key in (*_SCALARS, "action_names", "actions", "keys", *_SHAPES):
         if key not in a:
             raise DemoError(f"{name}: key {key!r} is missing")
     if str(a["format"]) != FORMAT:
@@ -125,6 +126,12 @@ def _validate(a: dict[str, np.ndarray], name: str) -> None:
             raise DemoError(f"{name}: key {key!r} must be {what}, got {a[key]!r}")
     if str(a["peg"]) not in PEG_NAMES:
         raise DemoError(f"{name}: key 'peg' is {str(a['peg'])!r}, not one of {list(PEG_NAMES)}")
+    if str(a["source"]) not in SOURCES:
+        raise DemoError(f"{name}: key 'source' is {str(a['source'])!r}, not one of "
+                        f"{list(SOURCES)}")
+    if [str(x) for x in np.atleast_1d(a["action_names"])] != list(ACTIONS):
+        raise DemoError(f"{name}: key 'action_names' is {a['action_names'].tolist()}, not this "
+                        f"version's action vocabulary {list(ACTIONS)}")
     actions = a["actions"]
     if actions.ndim != 1 or actions.dtype.kind != "U":
         raise DemoError(f"{name}: key 'actions' must be a 1-D array of action names, got "
@@ -137,6 +144,10 @@ def _validate(a: dict[str, np.ndarray], name: str) -> None:
         k = next(i for i, x in enumerate(actions) if str(x) in unknown)
         raise DemoError(f"{name}: key 'actions' holds unknown action(s) {unknown} (first at "
                         f"step {k}); the actions are {list(ACTIONS)}")
+    keys = a["keys"]
+    if keys.shape != (T,) or [str(k) for k in keys] != [KEYS[str(x)] for x in actions]:
+        raise DemoError(f"{name}: key 'keys' must hold the key code of each step's action "
+                        f"({T} steps), got shape {keys.shape}")
     for key, shape in _SHAPES.items():
         arr = a[key]
         want = tuple(T if s is None else s for s in shape)
@@ -153,7 +164,7 @@ def load_demo(path: str | Path) -> Demonstration:
     if not path.is_file():
         raise DemoError(f"{path}: demonstration file not found")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open_npz(path) as z:
             arrays = {k: z[k] for k in z.files}
     except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
         raise DemoError(f"{path}: not a readable npz archive ({err})") from None

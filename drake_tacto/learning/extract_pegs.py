@@ -206,27 +206,11 @@ class PegSpec:
         L = self.channel_length_m
         return L / (L + self.lift_m)
 
-    def path_length_m(self) -> float:
-        """Distance the head centre travels along the whole path [m] (approximate)."""
-        pts = [self.peg_pose_on_path(s).multiply(self.head_pose().translation())
-               for s in np.linspace(0, 1, 101)]
-        return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
-
     # ------------------------------------------------------------------ extraction test
     def lowest_shank_point_m(self, X_HP: RigidTransform) -> float:
         """Height in H of the shank's lowest corner [m] (≥ 0: out of the channel)."""
         z = [X_HP.multiply(corner_points(b.size, b.X).T)[2].min() for b in self.peg_boxes()]
         return float(min(z))
-
-    # ------------------------------------------------------------------ mass
-    def mass_and_com(self) -> tuple[float, np.ndarray]:
-        """Mass [kg] and centre of mass in P [m]."""
-        parts = [(b.size[0] * b.size[1] * b.size[2], b.X.translation()) for b in self.peg_boxes()]
-        h = self.head_pose().translation()
-        parts.append((math.pi * self.head_radius_m ** 2 * self.head_length_m, h))
-        vol = sum(v for v, _ in parts)
-        com = sum(v * p for v, p in parts) / vol
-        return self.density_kg_m3 * vol, com
 
 
 def corner_points(size: tuple[float, float, float], X: RigidTransform) -> np.ndarray:

@@ -39,7 +39,7 @@ loss history.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -277,8 +277,3 @@ def init_q_network(model: Any, pretrained: PretrainNet) -> None:
     state = pretrained.q_net.state_dict()
     model.policy.q_net.q_net.load_state_dict(state)
     model.policy.q_net_target.q_net.load_state_dict(state)
-
-
-def config_dict(obj: Any) -> dict[str, Any]:
-    """A dataclass as a JSON-ready dict."""
-    return asdict(obj)

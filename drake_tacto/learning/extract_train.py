@@ -44,7 +44,7 @@ from drake_tacto.envs.extract import (
     PegExtractionTask,
     make_peg_extraction_env,
 )
-from drake_tacto.io import atomic_write, read_json_mapping, write_atomically
+from drake_tacto.io import atomic_write, read_json_mapping, set_aside, write_atomically
 from drake_tacto.learning.extract_demos import Demonstration, load_demos
 from drake_tacto.learning.extract_pegs import PEG_NAMES
 from drake_tacto.learning.extract_pretrain import (
@@ -119,9 +119,10 @@ class EpisodeTracker(BaseCallback):
 
 
 class SafeCheckpoints(BaseCallback):
-    """Every ``every`` steps: ``dqn_<n>_steps.zip`` and ``dqn_replay_buffer_<n>_steps.npz``.
+    """Every ``every`` steps: ``dqn_replay_buffer_<n>_steps.npz``, then ``dqn_<n>_steps.zip``.
 
-    Both are written through a temporary file and a rename; the buffer is plain arrays
+    Both are written through a temporary file and a rename, the buffer first, so a model
+    file always has its buffer beside it; the buffer is plain arrays
     (:func:`~drake_tacto.learning.sb3_io.save_replay_buffer`), not SB3's pickle.
     """
 
@@ -132,21 +133,43 @@ class SafeCheckpoints(BaseCallback):
     def _on_step(self) -> bool:
         if self.n_calls % self.every == 0:
             n = self.model.num_timesteps
+            save_replay_buffer(self.model, replay_buffer_path(self.folder / f"dqn_{n}_steps.zip"))
             save_sb3(self.model, self.folder / f"dqn_{n}_steps.zip")
-            save_replay_buffer(self.model, self.folder / f"dqn_replay_buffer_{n}_steps.npz")
         return True
+
+
+def replay_buffer_path(checkpoint: Path) -> Path:
+    """The replay buffer file written with the DQN checkpoint ``dqn_<n>_steps.zip``."""
+    return checkpoint.with_name(checkpoint.stem.replace("dqn_", "dqn_replay_buffer_") + ".npz")
+
+
+def latest_complete_checkpoint(folder: Path) -> Path:
+    """The newest ``dqn_<n>_steps.zip`` in ``folder`` that has its replay buffer beside it.
+
+    FileNotFoundError naming the folder when there is none: resuming without the buffer
+    would train at once on a nearly empty one.
+    """
+    ckpts = sorted(Path(folder).glob("dqn_*_steps.zip"), key=lambda p: int(p.stem.split("_")[-2]))
+    if not ckpts:
+        raise FileNotFoundError(f"{folder}: no checkpoint to resume from")
+    complete = [c for c in ckpts if replay_buffer_path(c).is_file()]
+    if not complete:
+        raise FileNotFoundError(f"{folder}: no checkpoint has its replay buffer "
+                                f"({replay_buffer_path(ckpts[-1]).name} is missing)")
+    return complete[-1]
 
 
 def load_dqn(path: str | Path, env: Any = None, *, settings: DQNSettings | None = None) -> Any:
     """A DQN checkpoint loaded without unpickling (spaces from ``env`` or from the task)."""
     from stable_baselines3 import DQN
 
-    s = settings or DQNSettings()
+    # Without settings the file's own train_freq is used; with them, it must match.
+    freq = None if settings is None else (settings.train_freq, "step")
     if env is None:  # the task defines its spaces without building a scene
         task = PegExtractionTask()
         return load_sb3(DQN, path, observation_space=task.observation_space,
-                        action_space=task.action_space, train_freq=(s.train_freq, "step"))
-    return load_sb3(DQN, path, env, train_freq=(s.train_freq, "step"))
+                        action_space=task.action_space, train_freq=freq)
+    return load_sb3(DQN, path, env, train_freq=freq)
 
 
 def training_orientations(peg: str) -> tuple[float, ...]:
@@ -180,17 +203,16 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
     env = make_train_env(peg, orientation_deg)
     model = None
     if resume:
-        ckpts = sorted(ckpt_dir.glob("dqn_*_steps.zip"),
-                       key=lambda p: int(p.stem.split("_")[-2]))
-        if not ckpts:
-            raise FileNotFoundError(f"{ckpt_dir}: no checkpoint to resume from")
-        model = load_dqn(ckpts[-1], env, settings=settings)
-        buf = ckpts[-1].with_name(ckpts[-1].stem.replace("dqn_", "dqn_replay_buffer_") + ".npz")
-        if buf.is_file():
-            load_replay_buffer(model, buf)
+        checkpoint = latest_complete_checkpoint(ckpt_dir)
+        model = load_dqn(checkpoint, env, settings=settings)
+        load_replay_buffer(model, replay_buffer_path(checkpoint))
         # Loading re-applies the first run's seed (SB3's _setup_model); a resumed run must
         # draw fresh episodes and exploration, so offset the seed by the steps done.
         model.set_random_seed(seed + model.num_timesteps)
+    else:  # a fresh run: keep an earlier run's checkpoints out of a later resume's way
+        moved = set_aside(out, ("checkpoints",))
+        if moved is not None:
+            print(f"an earlier run's checkpoints moved to {moved}")
     if model is None:
         model = make_dqn(env, pretrained=pretrained, total_timesteps=total_timesteps, seed=seed,
                          settings=settings, tensorboard_log=str(out / "tb"))

@@ -9,7 +9,8 @@ env's default (:data:`TRAIN_ENV_KWARGS`). Outputs under ``out_dir``:
 
 - ``checkpoints/ppo_<steps>_steps.zip`` every ``checkpoint_every`` attempts (with a
   ``.json`` sidecar: training wall time so far); a new run in the same folder resumes from
-  the newest one (``resume=True``);
+  the newest one (``resume=True``); a fresh run (``resume=False`` or no checkpoint) first
+  moves an earlier run's checkpoints and logs into ``replaced-<k>/``;
 - ``episodes.csv``: one row per finished episode (appended, so it survives a resume):
   total steps, worker, reward, attempts, success, reason;
 - ``tensorboard/``: SB3's TensorBoard logs plus ``grasp/success_rate`` and
@@ -27,6 +28,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,7 +37,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drake_tacto.io import atomic_write, read_json_mapping, write_atomically
+from drake_tacto.io import atomic_write, read_json_mapping, set_aside, write_atomically
 from drake_tacto.learning.sb3_io import CheckpointError, load_sb3, save_sb3
 
 __all__ = ["CheckpointError", "TrainConfig", "load_model", "train"]
@@ -171,11 +173,12 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
             if not new:  # resumed: drop the episodes after the checkpoint, they run again
                 with self.path.open(newline="") as f:
                     rows = list(csv.reader(f))
-                kept = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= self.model.num_timesteps]
-                if len(kept) < len(rows):
-                    text = io.StringIO()
-                    csv.writer(text).writerows(kept)
-                    write_atomically(self.path, text.getvalue())
+                # A line cut by a crash has too few fields or a partial number: dropped.
+                kept = rows[:1] + [r for r in rows[1:] if _episode_row_steps(r) is not None
+                                   and _episode_row_steps(r) <= self.model.num_timesteps]
+                text = io.StringIO()
+                csv.writer(text).writerows(kept)
+                write_atomically(self.path, text.getvalue())
             self.file = self.path.open("a", newline="")
             self.writer = csv.writer(self.file)
             if new:
@@ -202,10 +205,16 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
             return True
 
         def _on_rollout_end(self) -> None:
+            self.flush()
+
+        def flush(self) -> None:
             self.file.flush()
+            os.fsync(self.file.fileno())
 
         def _on_training_end(self) -> None:
             self.file.close()
+
+    episodes_log = Episodes()
 
     class Checkpoints(BaseCallback):
         """Saves ``checkpoints/ppo_<steps>_steps.zip`` (atomically) every so often."""
@@ -216,6 +225,7 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
         def _on_step(self) -> bool:
             if self.model.num_timesteps - self.last >= cfg.checkpoint_every:
                 self.last = self.model.num_timesteps
+                episodes_log.flush()  # every episode up to the checkpoint is on disk
                 path = save_sb3(self.model, out_dir / "checkpoints" /
                                 f"ppo_{self.model.num_timesteps}_steps.zip")
                 wall = prior_wall_s + time.perf_counter() - t0  # survives a crash
@@ -223,11 +233,22 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
                     {"attempts": int(self.model.num_timesteps),
                      "wall_time_total_s": round(wall, 1)}))
                 episodes = out_dir / "episodes.csv"
-                if episodes.exists():  # curves so far (flushed at each rollout end)
+                if episodes.exists():  # curves so far
                     plot_learning_curves(episodes, out_dir / "learning_curves.png")
             return True
 
-    return [Progress(), Episodes(), Checkpoints()]
+    return [Progress(), episodes_log, Checkpoints()]
+
+
+def _episode_row_steps(row: list[str]) -> int | None:
+    """The timestep count of a complete episodes.csv row, None for a cut or bad one."""
+    if len(row) != 6:
+        return None
+    try:
+        float(row[2]), int(row[3]), int(row[4])
+        return int(row[0])
+    except (TypeError, ValueError):
+        return None
 
 
 _RESUME_MAY_CHANGE = ("total_timesteps", "checkpoint_every", "device")
@@ -255,6 +276,11 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)  # a 2 x 64 MLP: threads only compete with the simulators
     checkpoint = latest_checkpoint(out_dir) if resume else None
+    if checkpoint is None:  # a fresh run: keep an earlier run's files out of its way
+        moved = set_aside(out_dir, ("checkpoints", "episodes.csv", "train_config.json",
+                                    "train_summary.json"))
+        if moved is not None:
+            print(f"an earlier run's checkpoints and logs moved to {moved}")
     # A resumed run draws fresh episodes: offset the worker seeds by the steps done.
     start = 0 if checkpoint is None else int(checkpoint.stem.split("_")[1])
     env = make_vec_env(cfg.n_envs, cfg.seed + start, cfg.env_kwargs)
@@ -262,6 +288,9 @@ def train(cfg: TrainConfig, out_dir: str | Path, *, resume: bool = True) -> dict
         if checkpoint is not None:
             model = load_model(checkpoint, env, device=cfg.device)
             model.set_env(env)
+            # Loading re-applies the first run's seed (SB3's _setup_model): re-seed torch,
+            # the action space and the workers with the offset seed.
+            model.set_random_seed(cfg.seed + start)
             env.seed(cfg.seed + start)
             print(f"resuming from {checkpoint} ({model.num_timesteps} attempts done)")
         else:
@@ -320,7 +349,8 @@ def plot_learning_curves(episodes_csv: str | Path, out: str | Path, window: int 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = list(csv.DictReader(Path(episodes_csv).open()))
+    with Path(episodes_csv).open(newline="") as f:  # a running job may have cut its last line
+        rows = [r for r in csv.DictReader(f) if _episode_row_steps(list(r.values())) is not None]
     reward = np.array([float(r["reward"]) for r in rows])
     steps = np.array([float(r["attempts"]) for r in rows])
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)

@@ -51,15 +51,21 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     seeds = list(range(args.seed, args.seed + args.episodes))
     previous: dict[str, Any] = {}
     cache = Path(args.out).with_suffix(".json")
-    if args.reuse and cache.exists():  # methods already evaluated on exactly these seeds
-        previous = {m: r for m, r in json.loads(cache.read_text()).items()
-                    if m in methods and m != "ppo" and [x["seed"] for x in r] == seeds}
+    env_kwargs = _env_kwargs(args)
+    if args.reuse and cache.exists():
+        stored = json.loads(cache.read_text())
+        # Only methods evaluated on exactly these seeds and environment settings.
+        if isinstance(stored, dict) and stored.get("env_kwargs") == env_kwargs:
+            previous = {m: r for m, r in stored.get("results", {}).items()
+                        if m in methods and m != "ppo" and [x["seed"] for x in r] == seeds}
+        else:
+            print(f"{cache}: other environment settings; evaluating afresh")
     todo = [m for m in methods if m not in previous]
     results = evaluate(todo, seeds, model_path=args.model, workers=args.workers,
-                       env_kwargs=_env_kwargs(args)) if todo else {}
+                       env_kwargs=env_kwargs) if todo else {}
     results = {m: previous.get(m) or results[m] for m in methods}
     table = write_report(results, args.out, title=f"{args.episodes} held-out episodes, seeds "
-                         f"{seeds[0]}..{seeds[-1]}")
+                         f"{seeds[0]}..{seeds[-1]}", env_kwargs=env_kwargs)
     print(table)
     print(f"wrote {args.out}")
     return 0
@@ -117,7 +123,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="processes")
     p.add_argument("--out", type=Path, default=Path("runs/grasp/evaluation.md"))
     p.add_argument("--reuse", action="store_true",
-                   help="take baseline results on the same seeds from OUT's .json")
+                   help="take baseline results on the same seeds and environment settings from "
+                        "OUT's .json")
     _add_env_options(p)
     p.set_defaults(func=_cmd_evaluate)
 

@@ -51,7 +51,8 @@ class RandomSearch:
     """Each attempt a target uniformly within ±2σ of the estimate."""
 
     def reset(self, seed: int, config: GraspConfig, first_obs: np.ndarray) -> None:
-        """Seeds its generator; the target starts at the estimate (offset 0 m)."""
+        """Seeds its generator; offsets count from the estimate (the first attempt already
+        goes to a random one)."""
         self.rng = np.random.default_rng([seed, 0x5EA])
         self.config, self.offset_m = config, 0.0
 
@@ -190,8 +191,9 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, float]:
 
 
 def write_report(results: dict[str, list[dict[str, Any]]], out: str | Path,
-                 title: str = "") -> str:
-    """A markdown table (to ``out``) and the episode records (``out`` with .json)."""
+                 title: str = "", env_kwargs: dict[str, Any] | None = None) -> str:
+    """A markdown table (to ``out``) and, in ``out`` with .json, the episode records with
+    the environment settings that made them (``{"env_kwargs": ..., "results": ...}``)."""
     lines = [f"# Grasp approach evaluation{': ' + title if title else ''}", "",
              "| method | success rate | mean attempts (successes) | mean attempts (all) |",
              "|---|---|---|---|"]
@@ -202,7 +204,8 @@ def write_report(results: dict[str, list[dict[str, Any]]], out: str | Path,
     table = "\n".join(lines) + "\n"
     out = Path(out)
     write_atomically(out, table)
-    write_atomically(out.with_suffix(".json"), json.dumps(results, indent=1))
+    write_atomically(out.with_suffix(".json"), json.dumps(
+        {"env_kwargs": env_kwargs or {}, "results": results}, indent=1))
     return table
 
 

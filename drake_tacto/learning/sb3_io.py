@@ -11,12 +11,16 @@ state (last observation, episode buffers) dropped, as SB3 itself does on a new e
 entry it does not know is refused. The tensors are read by SB3 with
 ``torch.load(weights_only=True)``, which loads tensors only.
 
+:func:`save_sb3` adds one plain JSON member, ``drake_tacto.json``, holding what SB3 keeps
+only pickled and a load needs: a DQN's ``train_freq``. SB3 ignores the member.
+
 Replay buffers (for resuming a DQN run) are saved as ``.npz`` of plain arrays
 (:func:`save_replay_buffer`, :func:`load_replay_buffer`), not SB3's pickle.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import re
 import zipfile
@@ -26,7 +30,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drake_tacto.io import atomic_write
+from drake_tacto.io import atomic_write, open_npz
 
 
 class CheckpointError(ValueError):
@@ -53,6 +57,25 @@ def _algorithm_classes(algo: type) -> dict[str, type]:
     if issubclass(algo, DQN):
         return {"policy_class": DQNPolicy, "replay_buffer_class": ReplayBuffer}
     raise TypeError(f"load_sb3 supports PPO and DQN, not {algo.__name__}")
+
+
+_META_MEMBER = "drake_tacto.json"
+
+
+def _stored_train_freq(path: Path) -> tuple[int, str] | None:
+    """The ``train_freq`` :func:`save_sb3` recorded in ``path`` (None: not recorded)."""
+    with zipfile.ZipFile(path) as z:
+        if _META_MEMBER not in z.namelist():
+            return None
+        try:
+            meta = json.loads(z.read(_META_MEMBER).decode())
+            if meta["train_freq"] is None:  # an algorithm without one (PPO)
+                return None
+            n, unit = meta["train_freq"]
+            return int(n), str(unit)
+        except (KeyError, TypeError, ValueError) as err:
+            raise CheckpointError(f"{path}: member {_META_MEMBER!r} has no readable "
+                                  f"'train_freq' ({err})") from None
 
 
 def _read_data(path: Path) -> dict[str, Any]:
@@ -95,6 +118,10 @@ def _check_space(path: Path, key: str, entry: dict[str, Any], space: gym.Space) 
         if "Box" not in kind:
             raise CheckpointError(f"{path}: {key} is {kind}, the environment's is a Box")
         shape = tuple(entry.get("_shape", ()))
+        dtype = entry.get("dtype")
+        if dtype is not None and np.dtype(str(dtype)) != space.dtype:
+            raise CheckpointError(f"{path}: {key} has dtype {dtype}, the environment's "
+                                  f"{space.dtype}")
         if shape != space.shape:
             raise CheckpointError(f"{path}: {key} has shape {shape}, the environment's "
                                   f"{space.shape}")
@@ -134,18 +161,28 @@ def _constant_schedule(path: Path, key: str, entry: dict[str, Any]) -> float:
 
 
 def safe_custom_objects(path: str | Path, algo: type, observation_space: gym.Space,
-                        action_space: gym.Space, *, train_freq: tuple[int, str] = (4, "step"),
-                        ) -> dict[str, Any]:
+                        action_space: gym.Space, *,
+                        train_freq: tuple[int, str] | None = None) -> dict[str, Any]:
     """SB3 ``custom_objects`` that replace every pickled entry of ``path``'s ``data``.
+
+    ``train_freq`` (a DQN's, e.g. ``(4, "step")``): None takes the one :func:`save_sb3`
+    recorded, or SB3's default ``(4, "step")`` for a file without it.
 
     Raises:
         CheckpointError: a missing or corrupt file, spaces or classes that do not match,
-            a non-constant PPO clip range, or a pickled entry this loader does not know.
+            a non-constant PPO clip range, a ``train_freq`` other than the recorded one, or
+            a pickled entry this loader does not know.
     """
     from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
 
     path = Path(path)
     data = _read_data(path)
+    stored = _stored_train_freq(path)
+    if train_freq is not None and stored is not None and (
+            int(train_freq[0]), str(train_freq[1])) != stored:
+        raise CheckpointError(f"{path}: trained with train_freq {stored}, asked to load with "
+                              f"{tuple(train_freq)}")
+    train_freq = train_freq or stored or (4, "step")
     classes = _algorithm_classes(algo)
     spaces = {"observation_space": observation_space, "action_space": action_space}
     custom: dict[str, Any] = {}
@@ -177,12 +214,12 @@ def safe_custom_objects(path: str | Path, algo: type, observation_space: gym.Spa
 
 def load_sb3(algo: type, path: str | Path, env: Any = None, *,
              observation_space: gym.Space | None = None, action_space: gym.Space | None = None,
-             device: str = "cpu", train_freq: tuple[int, str] = (4, "step")) -> Any:
+             device: str = "cpu", train_freq: tuple[int, str] | None = None) -> Any:
     """``algo.load(path)`` (PPO or DQN) without unpickling anything from the file.
 
     The spaces come from ``env`` (a gymnasium env or a VecEnv) or from the two keyword
-    arguments; the checkpoint must describe the same spaces. ``train_freq`` restores a
-    DQN's training frequency, which SB3 stores only pickled.
+    arguments; the checkpoint must describe the same spaces. ``train_freq``: a DQN's
+    training frequency, which SB3 stores only pickled (see :func:`safe_custom_objects`).
 
     Raises:
         CheckpointError: see :func:`safe_custom_objects`; also a file SB3 cannot load.
@@ -201,8 +238,15 @@ def load_sb3(algo: type, path: str | Path, env: Any = None, *,
 
 
 def save_sb3(model: Any, path: str | Path) -> Path:
-    """``model.save`` through a temporary file and a rename (no half-written zips)."""
-    return atomic_write(path, model.save)
+    """``model.save`` plus the ``drake_tacto.json`` member, through a temporary file and a
+    rename (no half-written zips)."""
+    buffer = io.BytesIO()
+    model.save(buffer)
+    freq = getattr(model, "train_freq", None)
+    meta = {"train_freq": [int(freq.frequency), freq.unit.value] if freq is not None else None}
+    with zipfile.ZipFile(buffer, "a") as z:
+        z.writestr(_META_MEMBER, json.dumps(meta))
+    return atomic_write(path, lambda f: f.write(buffer.getvalue()))
 
 
 def save_replay_buffer(model: Any, path: str | Path) -> Path:
@@ -223,7 +267,7 @@ def load_replay_buffer(model: Any, path: str | Path) -> None:
     """
     path, buf = Path(path), model.replay_buffer
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with open_npz(path) as z:
             arrays = {name: z[name] for name in (*_BUFFER_ARRAYS, "pos", "full")}
     except (KeyError, ValueError, OSError, zipfile.BadZipFile) as err:
         raise CheckpointError(f"{path}: not a replay buffer file: {err}") from None

@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
@@ -180,16 +182,21 @@ class PressureGraspController(LeafSystem):
     before ``close_time_s``, and at least one sample each): tension grows until the rise reaches ``target_rise_kPa`` and
     then holds the grasp force there (the thesis used a fuzzy controller on pressure and
     micro-vibration; an integral pressure loop gives the same stable grasp). One update per
-    sensor period.
+    sensor period. With ``hold_from_s`` the loop stops at that time and each tension stays
+    where the loop left it (an actuator holding its torque once the grasp is stable).
     """
 
     def __init__(self, *, baro_layout: BlockLayout, fingers: list[int], update_period_s: float,
                  close_time_s: float = 0.2, target_rise_kPa: float = 3.0,
                  gain_N_per_kPa_s: float = 40.0, approach_rate_N_s: float = 20.0,
-                 tension_limit_N: float = 40.0) -> None:
+                 tension_limit_N: float = 40.0, hold_from_s: float | None = None) -> None:
         super().__init__()
         if len(fingers) != baro_layout.n_modules:
             raise ValueError("fingers needs one finger index (0 or 1) per module")
+        if hold_from_s is not None and hold_from_s <= close_time_s:
+            raise ValueError(f"hold_from_s={hold_from_s} must come after close_time_s="
+                             f"{close_time_s}")
+        self._hold = math.inf if hold_from_s is None else float(hold_from_s)
         self._layout = baro_layout
         self._fingers = np.asarray(fingers)
         self._close, self._target = close_time_s, target_rise_kPa
@@ -211,6 +218,8 @@ class PressureGraspController(LeafSystem):
         kpa = np.array([data[m, : counts[m], 2].mean() if counts[m] else np.nan
                         for m in range(n)])
         base_sum, base_n = x[2:2 + n], x[2 + n:]
+        if context.get_time() >= self._hold:
+            return  # the discrete state keeps its value
         # Closing waits for a baseline sample of every module, however early close_time_s is.
         if context.get_time() < self._close or not np.all(base_n > 0):
             ok = np.isfinite(kpa)

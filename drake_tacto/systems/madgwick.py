@@ -385,11 +385,11 @@ class MadgwickFilter(LeafSystem):
     last sample timestamp (n) [s], initialised flag (n).
 
     Update ordering: Drake evaluates all discrete updates of one tick from the state
-    *before* that tick. If the upstream block is discrete state updated with the same
-    period (and offset 0), the filter at tick k reads the block that upstream published
-    at tick k-1: one period of latency, and each block is filtered exactly once (the
-    first tick sees upstream's initial, normally empty, block). Run the filter at the
-    upstream's period: a slower filter would miss blocks. A faster one, or a block held
+    *before* that tick. The :class:`~drake_tacto.systems.tactile.TactileSensorBank`
+    publishes its block half a plant step before each multiple of its period, so the
+    filter at offset 0 filters each block once, half a step after it was published (an
+    upstream updated at the same instants instead would be read one period late). Run the
+    filter at the upstream's period: a slower filter would miss blocks. A faster one, or a block held
     for several ticks, is harmless: samples whose timestamps are not newer than the last
     one used are skipped, so no sample is ever filtered twice.
 

@@ -51,6 +51,9 @@ _Q, _F, _ACC, _GYRO = 0, 13, 19, 22
 GRAVITY_M_S2 = 9.80665
 MAX_SEED = 2**53 - 1
 """Largest noise seed: the seed is a Drake numeric parameter (a double), exact up to 2**53."""
+MAX_RATE_SPREAD = 0.2
+"""Largest relative spread of the modules' sample rates (``rate_spread``): each rate is drawn
+as rate_hz·(1 + rate_spread·z) with z a standard normal clipped to ±4, so it stays positive."""
 
 
 def checked_seed(seed: int, key: str = "seed") -> int:
@@ -67,7 +70,8 @@ class BarometerConfig:
     rate_hz: float = 400.0
     """Nominal sample rate [Hz] (the thesis measured 402 Hz)."""
     rate_spread: float = 0.01
-    """Std of the per-run relative rate offset (rates varied between runs on the rig)."""
+    """Std of the per-run relative rate offset (rates varied between runs on the rig); at most
+    :data:`MAX_RATE_SPREAD`."""
     jitter_s: float = 2.5e-4
     """Half-width of the uniform timing jitter of each sample [s] (kept below a quarter period)."""
     baseline_kPa: float = 101.3
@@ -93,7 +97,7 @@ class MargConfig:
     rate_hz: float = 970.0
     """Nominal sample rate [Hz] (the thesis measured 911–973.5 Hz)."""
     rate_spread: float = 0.02
-    """Std of the per-run relative rate offset."""
+    """Std of the per-run relative rate offset; at most :data:`MAX_RATE_SPREAD`."""
     jitter_s: float = 1.0e-4
     """Half-width of the uniform timing jitter [s]."""
     acc_noise_m_s2: float = 0.02
@@ -196,8 +200,15 @@ def draw_module_params(config: TactileConfig, n_modules: int, seed: int) -> _Mod
     dev = run if config.device_seed is None else np.random.default_rng(
         np.random.SeedSequence([int(config.device_seed), 0xDE71CE]))
     nf = 0.0 if config.noise_free else 1.0
-    baro_period = 1.0 / (b.rate_hz * (1.0 + nf * b.rate_spread * run.standard_normal(n_modules)))
-    marg_period = 1.0 / (m.rate_hz * (1.0 + nf * m.rate_spread * run.standard_normal(n_modules)))
+    for name, spread in (("barometer", b.rate_spread), ("marg", m.rate_spread)):
+        if not 0.0 <= spread <= MAX_RATE_SPREAD:
+            raise ValueError(f"tactile.{name}.rate_spread must be in [0, {MAX_RATE_SPREAD}], "
+                             f"got {spread}")
+    # |z| < 4 keeps every rate within rate·(1 ± 4 spread), positive, as the block sizes assume.
+    baro_z = np.clip(run.standard_normal(n_modules), -4.0, 4.0)
+    marg_z = np.clip(run.standard_normal(n_modules), -4.0, 4.0)
+    baro_period = 1.0 / (b.rate_hz * (1.0 + nf * b.rate_spread * baro_z))
+    marg_period = 1.0 / (m.rate_hz * (1.0 + nf * m.rate_spread * marg_z))
     baro_phase = run.uniform(0.25, 0.75, n_modules) * baro_period
     baro_baseline = b.baseline_kPa + nf * b.baseline_spread_kPa * dev.standard_normal(n_modules)
     marg_phase = run.uniform(0.25, 0.75, n_modules) * marg_period
@@ -409,6 +420,15 @@ class TactileSensorBank(LeafSystem):
     produced during the last update period (MARG: t [s], acc [m/s²], gyro [rad/s], mag
     [gauss] in the chip frame; barometer: t [s], counts, pressure [kPa]).
     ``<module>.marg`` (10) and ``<module>.barometer`` (3) hold each module's latest sample.
+
+    Timing: with P the update period and h the plant step, the update at t = m·P − h/2
+    publishes the samples with timestamps in ((m−1)·P, m·P]; tick i of its input is the
+    plant's state at m·P − (N−1−i)·h (the state after the step that ends there). Half a
+    tick off the plant's steps, no event of the buffer coincides with a step, whose
+    order against the plant's update would depend on how each event time was rounded
+    (at a shared instant a hold would read the state before or after the step, or skip
+    a firing and keep a value one period old). A downstream system updating every P at
+    offset 0 reads each block once, half a tick after it was published.
     ``calibration`` (6 per module): the modules' gyroscope biases [rad/s] and hard-iron
     offsets [gauss] for the current seed, what a calibration of the device would measure
     (for :class:`~drake_tacto.systems.madgwick.MadgwickFilter`'s ``calibration`` input).
@@ -430,8 +450,10 @@ class TactileSensorBank(LeafSystem):
         for name, jitter, rate, spread in (("barometer", b.jitter_s, b.rate_hz, b.rate_spread),
                                            ("marg", m.jitter_s, m.rate_hz, m.rate_spread)):
             if rate <= 0 or nf * jitter >= 0.25 / (rate * (1 + 4 * spread)):
-                raise ValueError(f"tactile.{name}: jitter_s must stay below a quarter sample "
-                                 f"period and rate_hz must be positive (got {jitter}, {rate})")
+                raise ValueError(f"tactile.{name}: rate_hz must be positive and jitter_s below "
+                                 f"a quarter of the shortest sample period, 1 / (4 rate_hz (1 + "
+                                 f"4 rate_spread)) (got jitter_s {jitter}, rate_hz {rate}, "
+                                 f"rate_spread {spread})")
         fastest = lambda rate, spread: rate * (1 + 4 * nf * spread)  # noqa: E731
         self.baro_layout = BlockLayout(
             n, int(self.update_period_s * fastest(b.rate_hz, b.rate_spread)) + 3, len(BARO_CHANNELS))
@@ -447,7 +469,12 @@ class TactileSensorBank(LeafSystem):
         self._internal = self.DeclareDiscreteState(internal)
         self._baro = self.DeclareDiscreteState(self.baro_layout.empty())
         self._marg = self.DeclareDiscreteState(self.marg_layout.empty())
-        self.DeclarePeriodicDiscreteUpdateEvent(self.update_period_s, 0.0, self._update)
+        # Every event of the tick buffer and of this update sits half a tick before a plant
+        # step: at a plant step the order of the plant's update and another event of the
+        # same time depends on floating-point rounding of the two event times.
+        self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
+        self.DeclarePeriodicDiscreteUpdateEvent(
+            self.update_period_s, self.update_period_s - 0.5 * self.tick_s, self._update)
         self.DeclareStateOutputPort("marg_samples", self._marg)
         self.DeclareStateOutputPort("baro_samples", self._baro)
         self.DeclareVectorOutputPort(
@@ -509,23 +536,33 @@ class TactileSensorBank(LeafSystem):
             self._params_cache[seed] = (mp, c)
         return self._params_cache[seed]
 
-    def _update(self, context, discrete_state) -> None:  # noqa: ANN001
+    def _initialize(self, context, discrete_state) -> None:  # noqa: ANN001
+        """Remember the current tick (the one before the first block); emit nothing."""
         n = len(self.module_names)
         ticks = self.get_input_port(0).Eval(context).reshape(self.ticks_per_update, n, TICK_SIZE)
         internal = context.get_discrete_state(self._internal).value().copy()
-        if internal[0] == 0.0:
-            # First update: nothing buffered yet; remember the current tick and emit nothing.
-            internal[0] = 1.0
-            internal[1: 1 + n * TICK_SIZE] = ticks[-1].ravel()
-            internal[1 + n * TICK_SIZE: 1 + n * TICK_SIZE + n] = [
-                _normal_load(ticks[-1, i]) for i in range(n)]
-            discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
+        internal[0] = 1.0
+        internal[1: 1 + n * TICK_SIZE] = ticks[-1].ravel()
+        internal[1 + n * TICK_SIZE: 1 + n * TICK_SIZE + n] = [
+            _normal_load(ticks[-1, i]) for i in range(n)]
+        discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
+
+    def _update(self, context, discrete_state) -> None:  # noqa: ANN001
+        """At t = m·P − h/2: the block of samples in ((m−1)·P, m·P] (P the update period)."""
+        internal = context.get_discrete_state(self._internal).value()
+        if internal[0] == 0.0:  # not initialised (an update forced without the Simulator)
+            self._initialize(context, discrete_state)
             return
+        n = len(self.module_names)
+        ticks = self.get_input_port(0).Eval(context).reshape(self.ticks_per_update, n, TICK_SIZE)
+        internal = internal.copy()
         seed = int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0))
         mp, c = self._packed_params(seed)
         baro = np.empty(self.baro_layout.size)
         marg = np.empty(self.marg_layout.size)
-        process_ticks(ticks, internal, context.get_time(), self.tick_s, seed, mp, c,
+        period = self.update_period_s
+        t_end = round((context.get_time() + 0.5 * self.tick_s) / period) * period
+        process_ticks(ticks, internal, t_end, self.tick_s, seed, mp, c,
                       baro, self.baro_layout.max_samples, marg, self.marg_layout.max_samples)
         discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
         discrete_state.get_mutable_vector(self._baro).SetFromVector(baro)
@@ -687,15 +724,18 @@ def _staggered(builder: DiagramBuilder, source: OutputPort, count: int, stride: 
                tick_s: float, width: int, name: str) -> OutputPort:
     """``count`` consecutive samples of ``source`` spaced ``stride`` ticks, oldest first.
 
-    Hold j (period count·stride ticks, offset (j+1)·stride ticks) keeps the sample taken
-    (count−1−j)·stride ticks before the holds' common period ends; the newest is ``source``.
+    Hold j (period count·stride ticks, offset (j+1)·stride ticks less half a tick) keeps the
+    sample taken (count−1−j)·stride ticks before the holds' common period ends; the newest
+    is ``source``. Half a tick off the plant's steps, every hold reads the plant's state
+    after its step: at a step instant the order would depend on rounding (see
+    :class:`TactileSensorBank`).
     """
     if count == 1:
         return source
     mux = builder.AddNamedSystem(f"{name}_window", Multiplexer([width] * count))
     for j in range(count - 1):
         hold = builder.AddNamedSystem(f"{name}_hold_{j + 1}", ZeroOrderHold(
-            count * stride * tick_s, width, (j + 1) * stride * tick_s))
+            count * stride * tick_s, width, ((j + 1) * stride - 0.5) * tick_s))
         builder.Connect(source, hold.get_input_port())
         builder.Connect(hold.get_output_port(), mux.get_input_port(j))
     builder.Connect(source, mux.get_input_port(count - 1))

@@ -15,6 +15,7 @@ def _dataset(args: argparse.Namespace) -> int:
         config.frames = args.frames
     if args.objects:
         config.objects = args.objects
+    config.grasp.hold_after_settle = args.hold_grasp
     paths = generate_dataset(args.out, seed=args.seed, config=config)
     print(f"wrote {len(paths)} runs to {args.out}")
     return 0
@@ -97,6 +98,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=None, help="camera frames per run")
     p.add_argument("--objects", nargs="*", default=None,
                    help="cylinder_57 cylinder_65 cylinder_80 (default: all)")
+    p.add_argument("--hold-grasp", action="store_true",
+                   help="hold the tendon tensions once the grasp is stable instead of "
+                        "regulating the pressure during the turns")
     p.set_defaults(func=_dataset)
 
     for name, func, text in (("train", _train, "train one model and save it (safetensors)"),

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from drake_tacto.io import atomic_write
+from drake_tacto.io import atomic_write, open_npz
 
 FORMAT_VERSION = 1
 SOURCES = ("sim", "real")
@@ -222,7 +222,10 @@ def write_run(path: str | os.PathLike[str], record: RunRecord, *, compress: bool
         RunRecord(record.camera_t_s, record.camera_yaw_rad, record.modules, meta), str(path)
     )
     arrays = _arrays(checked)
-    arrays[META_KEY] = np.array(json.dumps(checked.meta, sort_keys=True))
+    try:
+        arrays[META_KEY] = np.array(json.dumps(checked.meta, sort_keys=True))
+    except TypeError as err:  # e.g. a numpy scalar in meta
+        raise RunFormatError(f"{path}: key '{META_KEY}': meta must be plain JSON ({err})") from None
     save = np.savez_compressed if compress else np.savez
     atomic_write(path, lambda f: save(f, **arrays))
     return path
@@ -242,7 +245,7 @@ def read_run(path: str | os.PathLike[str]) -> RunRecord:
 
 
 def _read_run(path: Path) -> RunRecord:
-    with np.load(path, allow_pickle=False) as archive:
+    with open_npz(path) as archive:
         files = set(archive.files)
         if META_KEY not in files:
             raise RunFormatError(f"{path}: missing key '{META_KEY}'")

@@ -87,6 +87,10 @@ class GraspConfig:
     target_rise_kPa: float = 3.0
     settle_s: float = 1.5
     """Time from the start to the first camera frame [s]: close and settle."""
+    hold_after_settle: bool = False
+    """Stop the pressure loop when the operator starts (``settle_s``) and hold each tendon
+    tension where the stable grasp left it; ``False``: the loop keeps regulating the
+    pressure during the turns (the thesis does not say which its fuzzy controller did)."""
 
 
 @dataclass
@@ -219,7 +223,8 @@ def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator
     grasp = builder.AddNamedSystem("grasp_controller", PressureGraspController(
         baro_layout=bank.baro_layout, fingers=fingers, update_period_s=bank.update_period_s,
         close_time_s=config.grasp.close_time_s, target_rise_kPa=config.grasp.target_rise_kPa,
-        tension_limit_N=scenario.underactuated_gripper.tension_limit_N))
+        tension_limit_N=scenario.underactuated_gripper.tension_limit_N,
+        hold_from_s=config.grasp.settle_s if config.grasp.hold_after_settle else None))
     builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port())
     builder.Connect(grasp.get_output_port(), inner.GetInputPort("gripper.tension_N"))
     logger = SampleLogger.AddToBuilder(builder, inner.GetOutputPort("marg_samples"),

@@ -31,7 +31,9 @@ Common steps: each stream's timestamps must be finite and increase (an error nam
 stream and the sample otherwise; ``reorder=True``, ``--reorder`` on the command line, sorts
 them instead, drops repeated times, first kept, and counts what it changed in
 ``meta["reordered_samples"]``); the magnetometer is taken at its sample closest to each IMU sample
-to form the MARG stream; times are shifted so the earliest sample of the run is at 0 s
+to form the MARG stream (an IMU sample farther than ``MAX_MAG_GAP_S`` from every magnetometer
+sample is an error naming the module and the time; ``meta["mag_offset_s"]`` keeps, per
+module, the mean and largest offset); times are shifted so the earliest sample of the run is at 0 s
 (the original time of 0 s is kept in ``meta["t0_s"]``). ``meta["source"]`` is ``"real"``.
 """
 
@@ -102,6 +104,11 @@ def _ordered(t: np.ndarray, values: np.ndarray, stream: str, source: str, reorde
     return t[keep], values[keep]
 
 
+MAX_MAG_GAP_S = 0.05
+"""Largest time [s] between an IMU sample and the magnetometer sample merged with it
+(the LSM9DS0's slowest useful magnetometer rate is 25 Hz, 0.04 s between samples)."""
+
+
 def _assemble(streams: _Streams, source: str, meta: dict[str, Any],
               reorder: bool = False) -> RunRecord:
     """Order (see :func:`_ordered`), merge IMU+mag, shift the time origin and validate."""
@@ -111,7 +118,7 @@ def _assemble(streams: _Streams, source: str, meta: dict[str, Any],
     fixed: dict[str, int] = {}
     cam_t, cam_yaw = _ordered(streams.camera[0] - t0, streams.camera[1], "camera angle",
                               source, reorder, fixed)
-    modules = []
+    modules, mag_offsets = [], []
     for i, (pressure, imu, mag) in enumerate(
         zip(streams.pressure, streams.imu, streams.mag, strict=True)
     ):
@@ -121,6 +128,15 @@ def _assemble(streams: _Streams, source: str, meta: dict[str, Any],
                               reorder, fixed)
         tm, imu_v = _ordered(imu[0] - t0, imu[1], f"module {i} imu", source, reorder, fixed)
         tg, mag_v = _ordered(mag[0] - t0, mag[1], f"module {i} mag", source, reorder, fixed)
+        nearest = nearest_index(tg, tm)
+        gap = np.abs(tg[nearest] - tm)
+        if gap.size and gap.max() > MAX_MAG_GAP_S:
+            k = int(np.argmax(gap > MAX_MAG_GAP_S))
+            raise ValueError(f"{source}: module {i} imu sample {k} at {tm[k] + t0!r} s has no "
+                             f"magnetometer sample within {MAX_MAG_GAP_S} s (nearest "
+                             f"{gap[k]:.3f} s away); trim the recording to where both run")
+        mag_offsets.append([float(gap.mean()) if gap.size else 0.0,
+                            float(gap.max()) if gap.size else 0.0])
         modules.append(
             ModuleStreams(
                 baro_t_s=tb,
@@ -128,10 +144,14 @@ def _assemble(streams: _Streams, source: str, meta: dict[str, Any],
                 marg_t_s=tm,
                 acc_m_s2=imu_v[:, :3],
                 gyro_rad_s=imu_v[:, 3:6],
-                mag_gauss=mag_v[nearest_index(tg, tm)],
+                mag_gauss=mag_v[nearest],
             )
         )
-    meta = {"source": "real", **meta, "n_modules": len(modules), "t0_s": t0}
+    if "source" in meta and meta["source"] != "real":
+        raise ValueError(f"{source}: meta key 'source' is {meta['source']!r}; an imported "
+                         f"recording is 'real'")
+    meta = {**meta, "source": "real", "n_modules": len(modules), "t0_s": t0,
+            "mag_offset_s": mag_offsets}
     if reorder:
         meta["reordered_samples"] = fixed
     return validate_record(RunRecord(cam_t, cam_yaw.reshape(-1), modules, meta), source)
