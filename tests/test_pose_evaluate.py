@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from sklearn.metrics import (
     explained_variance_score,
     mean_absolute_error,
@@ -153,6 +154,28 @@ def test_tiny_training_loss_falls(runs):
     val = windows.select(fold.val)
     mae = np.mean(np.abs(model.predict(val.gather()) - val.y))
     assert mae == pytest.approx(min(history.val_loss), rel=1e-4)
+
+
+def test_window_sweep_in_two_processes_gives_the_same_fits(dataset, tmp_path):
+    config = dataclasses.replace(TINY, windows=(10,), sweep_models=(), distill_kind=None,
+                                 compare_models=("lstm", "ridge"))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the worker gets one thread too: the same arithmetic
+    try:
+        one = run_window_sweep(dataset, tmp_path / "one", "quick", "cpu", 7, config=config,
+                               progress=False)
+        two = run_window_sweep(dataset, tmp_path / "two", "quick", "cpu", 7, config=config,
+                               progress=False, workers=2)
+    finally:
+        torch.set_num_threads(threads)
+    key = [(f.kind, f.fold, f.iteration, f.seed) for f in one.fits]
+    assert key == [(f.kind, f.fold, f.iteration, f.seed) for f in two.fits]
+    assert sorted({f.iteration for f in two.fits if f.kind == "lstm"}) == [0, 1]
+    for a, b in zip(one.fits, two.fits, strict=True):
+        assert a.metrics == pytest.approx(b.metrics, rel=1e-6, abs=1e-9)
+    assert (tmp_path / "two" / "models" / "lstm_w10.safetensors").is_file()
+    with pytest.raises(ValueError, match="workers must be at least 1"):
+        run_window_sweep(dataset, tmp_path / "x", config=config, workers=0)
 
 
 def test_window_sweep_outputs(dataset, tmp_path):

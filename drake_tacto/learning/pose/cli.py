@@ -47,7 +47,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             print("(the model's sidecar does not list its training labels)")
         return 0
     result = run_window_sweep(args.dataset, args.out, profile=args.profile, device=args.device,
-                              seed=args.seed)
+                              seed=args.seed, workers=args.workers)
     for path in getattr(result, "files", []):
         print(f"wrote {path}")
     return 0
@@ -124,6 +124,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         else:
             p.add_argument("--model", type=Path, default=None, help="a saved model to score")
             p.add_argument("--out", type=Path, default=Path("runs/pose/results"))
+            p.add_argument("--workers", type=int, default=1,
+                           help="processes that share the iterations (e.g. 2 on 2 cores)")
         p.set_defaults(func=func)
 
     p = cmds.add_parser("live", help="run a trained model online in the simulated rig")

@@ -418,6 +418,7 @@ def cross_validate(
     teachers: dict[tuple[int, int], YawModel] | None = None,
     name: str | None = None,
     keep_models: bool = False,
+    iterations: Sequence[int] | None = None,
 ) -> CVResult:
     """Train and score ``spec`` on every rolling fold, ``config.iterations`` times each.
 
@@ -425,22 +426,28 @@ def cross_validate(
     trains on :func:`distillation_windows` labelled by its teacher. ``name`` names the
     fits (default: the kind); ``keep_models`` keeps every fit's model in the result.
     ``name="ridge_tuned"`` fits a ridge per ``config.ridge_alphas`` on every fold and keeps
-    the one with the lowest validation MAE.
+    the one with the lowest validation MAE. ``iterations``: which of the iterations to run
+    (default all; fit seeds depend on the iteration index, not on this choice).
+    Deterministic (linear) models run iteration 0 only.
     """
     name = name or spec.kind
     folds = rolling_folds(windows, config.n_splits)
-    iterations = 1 if spec.kind in LINEAR_KINDS else config.iterations
+    its = list(range(config.iterations) if iterations is None else iterations)
+    if spec.kind in LINEAR_KINDS:
+        its = [0] if 0 in its else []
+    if not its:
+        raise ValueError(f"{name}: no iteration to run")
     fits: list[FitResult] = []
     models: dict[tuple[int, int], YawModel] = {}
     final, final_fit = None, None
     bar = tqdm(
-        total=len(folds) * iterations,
+        total=len(folds) * len(its),
         desc=f"{name} w={spec.window} folds",
         disable=not progress,
     )
     for fold in folds:
         train, val = windows.select(fold.train), windows.select(fold.val)
-        for it in range(iterations):
+        for it in its:
             fit_seed = seed + 1000 * fold.index + it
             if teachers is not None:
                 train = distillation_windows(
@@ -489,7 +496,7 @@ def cross_validate(
             fits.append(fit)
             if keep_models:
                 models[fold.index, it] = model
-            if fold is folds[-1] and it == 0:
+            if fold is folds[-1] and it == its[0]:
                 final, final_fit = model, fit
             bar.set_postfix(mae=f"{fits[-1].metrics['mae']:.4f}")
             bar.update()
@@ -635,74 +642,144 @@ def run_window_sweep(
     *,
     config: EvalConfig | None = None,
     progress: bool = True,
+    workers: int = 1,
 ) -> SweepResult:
     """Cross-validate the sweep models over the window sizes and the compared models at
     the comparison window; write tables, plots, models and ``config.json`` to ``out_dir``.
 
-    ``config`` overrides the named ``profile``.
+    ``config`` overrides the named ``profile``. ``workers`` > 1 spreads the iterations over
+    that many processes (iteration i to process i mod ``workers``; this one runs iteration
+    0, whose models are saved). The fits are the same as with one process when every
+    process uses the same number of torch threads (each gets its share of the cores).
     """
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
     config, profile, device = _resolve(config, profile, device)
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     runs = load_runs(dataset_dir, config)
     out_dir.mkdir(parents=True, exist_ok=True)
     meta = _provenance(dataset_dir, runs, profile=profile, device=device, seed=seed)
-    files = [report.write_json(out_dir / "config.json", {**meta, "config": config.to_dict()})]
+    files = [report.write_json(out_dir / "config.json", {**meta, "config": config.to_dict(),
+                                                         "workers": workers})]
     files.append(report.write_alignment_csv(out_dir / "alignment.csv", runs))
+    workers = min(workers, config.iterations)
+    groups = [list(range(g, config.iterations, workers)) for g in range(workers)]
+    pool = None
+    if workers > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
 
+        threads = max(1, torch.get_num_threads() // workers)
+        pool = ProcessPoolExecutor(max_workers=workers - 1,
+                                   mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = [pool.submit(_sweep_fits_worker, dataset_dir, config, device, seed, group,
+                               threads) for group in groups[1:]] if pool else []
+        before = torch.get_num_threads()
+        if pool:
+            torch.set_num_threads(threads)
+        try:
+            fits, architectures, details, more = _sweep(
+                runs, config, device, seed, groups[0], out_dir, meta, progress)
+        finally:
+            torch.set_num_threads(before)
+        for future in futures:
+            fits += future.result()
+    finally:
+        if pool:
+            pool.shutdown(cancel_futures=True)
+    files += more
+    order = {(w, k): i for i, (w, k) in enumerate(_sweep_plan(config))}
+    fits.sort(key=lambda f: (order[f.window, f.kind], f.fold, f.iteration))
+    window_rows, comparison_rows, tables = _write_summaries(
+        out_dir, fits, architectures, details, config
+    )
+    files += tables
+    return SweepResult(out_dir, fits, window_rows, comparison_rows, files)
+
+
+def _sweep_plan(config: EvalConfig) -> list[tuple[int, str]]:
+    """(window, model name) of every cross-validation of the sweep, in running order."""
     plan: dict[int, list[str]] = {w: list(config.sweep_models) for w in config.windows}
     compare = plan.setdefault(config.compare_window, [])
     compare += [k for k in config.compared_names if k not in compare]
+    return [(w, k) for w in sorted(plan) for k in plan[w]]
+
+
+def _sweep_fits_worker(dataset_dir: Path, config: EvalConfig, device: str, seed: int,
+                       iterations: list[int], threads: int) -> list[FitResult]:
+    """A worker process's share of :func:`run_window_sweep`: the fits of ``iterations``."""
+    torch.set_num_threads(threads)
+    runs = load_runs(dataset_dir, config)
+    return _sweep(runs, config, device, seed, iterations, None, {}, False)[0]
+
+
+def _sweep(
+    runs: Sequence[AlignedRun],
+    config: EvalConfig,
+    device: str,
+    seed: int,
+    iterations: list[int],
+    out_dir: Path | None,
+    meta: dict[str, Any],
+    progress: bool,
+) -> tuple[list[FitResult], dict[str, str], dict[str, dict[str, Any]], list[Path]]:
+    """Every cross-validation of the sweep for ``iterations``: (fits, architectures, cost
+    details, files). With ``out_dir`` (the process that runs iteration 0) it also saves
+    the compared models and the predictions plot, and measures the models' cost."""
     fits: list[FitResult] = []
     architectures: dict[str, str] = {}
     details: dict[str, dict[str, Any]] = {}  # cost figures per compared model
+    files: list[Path] = []
     teachers: dict[tuple[int, int], YawModel] = {}
-    for window in sorted(plan):
-        windows = windows_for(runs, window, config)
-        for kind in plan[window]:
-            spec = config.spec(kind, windows.n_features, window)
-            at_compare = window == config.compare_window
-            distilled = at_compare and kind == config.distilled_name
-            architectures[kind] = describe(spec) + (
-                f", distilled from the {config.teacher.upper()}" if distilled else ""
-            )
-            if kind == "ridge_tuned":
-                alphas = ", ".join(f"{a:g}" for a in config.ridge_alphas)
-                architectures[kind] = f"ridge, alpha per fold from ({alphas}) on validation"
-            result = cross_validate(
-                windows, spec, config, device=device, seed=seed, progress=progress,
-                teachers=teachers if distilled else None, name=kind,
-                keep_models=at_compare and kind == config.teacher and bool(config.distill_kind),
-            )  # fmt: skip
-            if result.models:
-                teachers = result.models
-            fits += result.fits
-            if at_compare and kind in config.compared_names:
-                cost = model_cost(result.final_model, latency_repeats=config.latency_repeats)
-                details[kind] = {
-                    "n_params": cost.n_params,
-                    "flops": cost.flops,
-                    "latency_ms": 1e3 * cost.latency_s,
-                }
-                path = out_dir / "models" / f"{kind}_w{window}.safetensors"
-                path.parent.mkdir(exist_ok=True)
-                last = rolling_folds(windows, config.n_splits)[result.final_fit.fold]
-                extra = {**meta, "fold": result.final_fit.fold, "metrics": result.final_fit.metrics,
-                         "train_spans_s": label_spans(windows.select(last.train)),
-                         "alignment": dataclasses.asdict(config.alignment)}
-                files.append(save_model(path, result.final_model, extra=extra))
-        if window == config.compare_window:
+    windows = None
+    plan = _sweep_plan(config)
+    for step, (window, kind) in enumerate(plan):
+        if windows is None or windows.window != window:
+            windows = windows_for(runs, window, config)
+        spec = config.spec(kind, windows.n_features, window)
+        at_compare = window == config.compare_window
+        distilled = at_compare and kind == config.distilled_name
+        architectures[kind] = describe(spec) + (
+            f", distilled from the {config.teacher.upper()}" if distilled else ""
+        )
+        if kind == "ridge_tuned":
+            alphas = ", ".join(f"{a:g}" for a in config.ridge_alphas)
+            architectures[kind] = f"ridge, alpha per fold from ({alphas}) on validation"
+        if spec.kind in LINEAR_KINDS and 0 not in iterations:
+            continue  # deterministic: fitted once, by the process that runs iteration 0
+        result = cross_validate(
+            windows, spec, config, device=device, seed=seed, progress=progress,
+            teachers=teachers if distilled else None, name=kind,
+            keep_models=at_compare and kind == config.teacher and bool(config.distill_kind),
+            iterations=iterations,
+        )  # fmt: skip
+        if result.models:
+            teachers = result.models
+        fits += result.fits
+        if out_dir is not None and at_compare and kind in config.compared_names:
+            cost = model_cost(result.final_model, latency_repeats=config.latency_repeats)
+            details[kind] = {
+                "n_params": cost.n_params,
+                "flops": cost.flops,
+                "latency_ms": 1e3 * cost.latency_s,
+            }
+            path = out_dir / "models" / f"{kind}_w{window}.safetensors"
+            path.parent.mkdir(exist_ok=True)
+            last = rolling_folds(windows, config.n_splits)[result.final_fit.fold]
+            extra = {**meta, "fold": result.final_fit.fold, "metrics": result.final_fit.metrics,
+                     "train_spans_s": label_spans(windows.select(last.train)),
+                     "alignment": dataclasses.asdict(config.alignment)}
+            files.append(save_model(path, result.final_model, extra=extra))
+        last_of_window = step == len(plan) - 1 or plan[step + 1][0] != window
+        if out_dir is not None and at_compare and last_of_window:
             files.append(
                 report.plot_predictions(
                     out_dir / f"predictions_w{window}.png", windows,
                     [f for f in fits if f.window == window and f.fold == config.n_splits - 1],
                 )
             )  # fmt: skip
-
-    window_rows, comparison_rows, tables = _write_summaries(
-        out_dir, fits, architectures, details, config
-    )
-    files += tables
-    return SweepResult(out_dir, fits, window_rows, comparison_rows, files)
+    return fits, architectures, details, files
 
 
 # --------------------------------------------------------------------------- train / evaluate
