@@ -146,7 +146,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--steps", type=int, default=4000,
                    help="environment steps in all (a --resume continues up to this total)")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
+    t.add_argument("--resume", action="store_true", help="continue from the newest checkpoint that has its replay buffer "
+                        "(without it, an earlier run's checkpoints move into replaced-<k>/)")
     t.add_argument("--experiment", choices=["thesis", "reduced", "compact", "smoke"], default=None)
     t.add_argument("--demos", type=Path, default=None, help="demonstrations (experiment)")
     t.add_argument("--out", type=Path, required=True)

@@ -107,7 +107,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--learning-rate", type=float, default=1e-3)
     p.add_argument("--checkpoint-every", type=int, default=1024, help="attempts")
     p.add_argument("--no-resume", action="store_true",
-                   help="start afresh even if the folder has checkpoints")
+                   help="start afresh even if the folder has checkpoints (the earlier "
+                        "run's checkpoints and logs move into replaced-<k>/)")
     p.add_argument("--test", action="store_true", help="16-attempt smoke run")
     _add_env_options(p, error_std_default="0.03 for training; the env's is 0.02")
     p.set_defaults(func=_cmd_train)
