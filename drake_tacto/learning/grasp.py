@@ -174,8 +174,8 @@ def _callbacks(cfg: TrainConfig, out_dir: Path, prior_wall_s: float, t0: float) 
                 with self.path.open(newline="") as f:
                     rows = list(csv.reader(f))
                 # A line cut by a crash has too few fields or a partial number: dropped.
-                kept = rows[:1] + [r for r in rows[1:] if _episode_row_steps(r) is not None
-                                   and _episode_row_steps(r) <= self.model.num_timesteps]
+                kept = rows[:1] + [r for r in rows[1:] if (n := _episode_row_steps(r)) is not None
+                                   and n <= self.model.num_timesteps]
                 text = io.StringIO()
                 csv.writer(text).writerows(kept)
                 write_atomically(self.path, text.getvalue())

@@ -420,6 +420,9 @@ class TactileSensorBank(LeafSystem):
     produced during the last update period (MARG: t [s], acc [m/s²], gyro [rad/s], mag
     [gauss] in the chip frame; barometer: t [s], counts, pressure [kPa]).
     ``<module>.marg`` (10) and ``<module>.barometer`` (3) hold each module's latest sample.
+    ``calibration`` (6 per module): the modules' gyroscope biases [rad/s] and hard-iron
+    offsets [gauss] for the current seed, what a calibration of the device would measure
+    (for :class:`~drake_tacto.systems.madgwick.MadgwickFilter`'s ``calibration`` input).
 
     Timing: with P the update period and h the plant step, the update at t = m·P − h/2
     publishes the samples with timestamps in ((m−1)·P, m·P]; tick i of its input is the
@@ -429,9 +432,6 @@ class TactileSensorBank(LeafSystem):
     (at a shared instant a hold would read the state before or after the step, or skip
     a firing and keep a value one period old). A downstream system updating every P at
     offset 0 reads each block once, half a tick after it was published.
-    ``calibration`` (6 per module): the modules' gyroscope biases [rad/s] and hard-iron
-    offsets [gauss] for the current seed, what a calibration of the device would measure
-    (for :class:`~drake_tacto.systems.madgwick.MadgwickFilter`'s ``calibration`` input).
 
     The seed is a numeric parameter (``set_seed``): the same seed gives the same samples.
     """
