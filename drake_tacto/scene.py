@@ -22,7 +22,13 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.parsing import ModelDirective
 
-from drake_tacto.systems.tactile import MAX_RATE_SPREAD, MAX_SEED, SKIN_COMPLIANCES, TactileConfig
+from drake_tacto.systems.tactile import (
+    MAX_RATE_SPREAD,
+    MAX_SEED,
+    SKIN_COMPLIANCES,
+    TactileConfig,
+    fastest_rate_hz,
+)
 
 
 @dataclass
@@ -349,7 +355,7 @@ def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
         # Each module's rate is drawn as rate_hz·(1 + rate_spread·z), z standard normal.
         rules.append((f"tactile.{sensor}.rate_spread", cfg.rate_spread <= MAX_RATE_SPREAD,
                       f"must be at most {MAX_RATE_SPREAD}"))
-        shortest_s = 0.25 / (cfg.rate_hz * (1 + 4 * cfg.rate_spread)) if cfg.rate_hz > 0 else 1.0
+        shortest_s = 0.25 / fastest_rate_hz(cfg.rate_hz, cfg.rate_spread) if cfg.rate_hz > 0 else 1.0
         rules.append((f"tactile.{sensor}.jitter_s", 0 <= cfg.jitter_s < shortest_s,
                       "must be in [0, a quarter of the shortest sample period, "
                       f"1 / (4 rate_hz (1 + 4 rate_spread)) = {shortest_s:.3g} s)"))

@@ -201,7 +201,6 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
     out = Path(out_dir)
     ckpt_dir = out / "checkpoints"
     env = make_train_env(peg, orientation_deg)
-    model = None
     if resume:
         checkpoint = latest_complete_checkpoint(ckpt_dir)
         model = load_dqn(checkpoint, env, settings=settings)
@@ -213,7 +212,6 @@ def train(peg: str, *, pretrained: PretrainNet | None, total_timesteps: int, see
         moved = set_aside(out, ("checkpoints",))
         if moved is not None:
             print(f"an earlier run's checkpoints moved to {moved}")
-    if model is None:
         model = make_dqn(env, pretrained=pretrained, total_timesteps=total_timesteps, seed=seed,
                          settings=settings, tensorboard_log=str(out / "tb"))
     remaining = total_timesteps - (model.num_timesteps if resume else 0)

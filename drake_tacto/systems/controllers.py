@@ -212,14 +212,14 @@ class PressureGraspController(LeafSystem):
             prerequisites_of_calc={self.discrete_state_ticket(self._state)})
 
     def _update(self, context: Context, discrete_state: object) -> None:
+        if context.get_time() >= self._hold:
+            return  # the discrete state keeps its value
         x = context.get_discrete_state(self._state).value().copy()
         n = self._layout.n_modules
         counts, data = self._layout.unpack(self.get_input_port(0).Eval(context))
         kpa = np.array([data[m, : counts[m], 2].mean() if counts[m] else np.nan
                         for m in range(n)])
         base_sum, base_n = x[2:2 + n], x[2 + n:]
-        if context.get_time() >= self._hold:
-            return  # the discrete state keeps its value
         # Closing waits for a baseline sample of every module, however early close_time_s is.
         if context.get_time() < self._close or not np.all(base_n > 0):
             ok = np.isfinite(kpa)

@@ -56,6 +56,11 @@ MAX_RATE_SPREAD = 0.2
 as rate_hz·(1 + rate_spread·z) with z a standard normal clipped to ±4, so it stays positive."""
 
 
+def fastest_rate_hz(rate_hz: float, rate_spread: float) -> float:
+    """The highest rate [Hz] a module can draw: rate_hz·(1 + 4 rate_spread)."""
+    return rate_hz * (1.0 + 4.0 * rate_spread)
+
+
 def checked_seed(seed: int, key: str = "seed") -> int:
     """``seed`` as an int in 0 … MAX_SEED, or a ValueError naming ``key``."""
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed <= MAX_SEED:
@@ -449,16 +454,17 @@ class TactileSensorBank(LeafSystem):
         nf = 0.0 if config.noise_free else 1.0
         for name, jitter, rate, spread in (("barometer", b.jitter_s, b.rate_hz, b.rate_spread),
                                            ("marg", m.jitter_s, m.rate_hz, m.rate_spread)):
-            if rate <= 0 or nf * jitter >= 0.25 / (rate * (1 + 4 * spread)):
+            if rate <= 0 or nf * jitter >= 0.25 / fastest_rate_hz(rate, spread):
                 raise ValueError(f"tactile.{name}: rate_hz must be positive and jitter_s below "
                                  f"a quarter of the shortest sample period, 1 / (4 rate_hz (1 + "
                                  f"4 rate_spread)) (got jitter_s {jitter}, rate_hz {rate}, "
                                  f"rate_spread {spread})")
-        fastest = lambda rate, spread: rate * (1 + 4 * nf * spread)  # noqa: E731
         self.baro_layout = BlockLayout(
-            n, int(self.update_period_s * fastest(b.rate_hz, b.rate_spread)) + 3, len(BARO_CHANNELS))
+            n, int(self.update_period_s * fastest_rate_hz(b.rate_hz, nf * b.rate_spread)) + 3,
+            len(BARO_CHANNELS))
         self.marg_layout = BlockLayout(
-            n, int(self.update_period_s * fastest(m.rate_hz, m.rate_spread)) + 3, len(MARG_CHANNELS))
+            n, int(self.update_period_s * fastest_rate_hz(m.rate_hz, nf * m.rate_spread)) + 3,
+            len(MARG_CHANNELS))
         self._params_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         _, _, _, self._o_lb, self._o_lm = _internal_layout(n)
         internal = np.zeros(self._o_lm + 10 * n)
