@@ -68,6 +68,7 @@ from drake_tacto.systems.tactile import (
     add_skin_compliance,
     add_tactile_sensors,
     max_bushing_step_s,
+    set_skin_dissipation,
 )
 
 
@@ -151,6 +152,9 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
     _check_modules(plant, modules, source)
     module_instances = [m.instance for m in modules]
     add_skin_compliance(plant, module_instances, scenario.tactile.skin)
+    if scenario.tactile.skin.hunt_crossley_dissipation_s_per_m is not None:
+        set_skin_dissipation(plant, scene_graph, module_instances,
+                             scenario.tactile.skin.hunt_crossley_dissipation_s_per_m)
     arm = under = hand = obj = None
     if scenario.arm:
         arm = _model_instance(plant, scenario.arm.model, "arm.model", source)

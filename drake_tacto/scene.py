@@ -375,6 +375,10 @@ def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
                       len(values) == 3 and low_ok and all(math.isfinite(v) for v in values),
                       "must have 3 entries (x, y, z of the skin frame), each finite and "
                       + ("positive" if "stiffness" in name else "not negative")))
+    hc = skin.hunt_crossley_dissipation_s_per_m
+    rules.append(("tactile.skin.hunt_crossley_dissipation_s_per_m",
+                  hc is None or (math.isfinite(hc) and hc >= 0),
+                  "must be finite and not negative [s/m] (or null: the model file's)"))
     if skin.compliance == "springs" and len(skin.force_damping_Ns_per_m) == 3 \
             and len(skin.torque_damping_Nms_per_rad) == 3:
         # The springs along axis a also carry the torsional damping about a + 2.

@@ -110,6 +110,20 @@ def test_scene_sets_the_contact_solver(tmp_path):
     assert plant.get_sap_near_rigid_threshold() == 0.5
 
 
+def test_skin_dissipation_replaces_the_model_files(tmp_path):
+    def dissipation(text):
+        scene = build_scene(load_scenario(_write(tmp_path, text)), source="scene.yaml")
+        inspector = scene.scene_graph.model_inspector()
+        skin = scene.plant.GetBodyByName("skin", scene.modules[0].instance)
+        (geometry,) = scene.plant.GetCollisionGeometriesForBody(skin)
+        props = inspector.GetProximityProperties(geometry)
+        return (props.GetProperty("material", "hunt_crossley_dissipation"),
+                props.GetProperty("hydroelastic", "hydroelastic_modulus"))
+    assert dissipation(GOOD) == (5.0, 1.0e6)  # models/sdf/tactile_module.sdf
+    text = GOOD + "tactile: {skin: {hunt_crossley_dissipation_s_per_m: 300.0}}\n"
+    assert dissipation(text) == (300.0, 1.0e6)  # the rest of the skin's properties stay
+
+
 @pytest.mark.parametrize("text, words", [
     (GOOD.replace("tactile_module.sdf", "no_such_model.sdf"),
      ["scene.yaml", "directives", "no_such_model.sdf"]),
@@ -159,6 +173,8 @@ def test_scene_sets_the_contact_solver(tmp_path):
      ["scene.yaml", "time_step_s", "bushing", "1.2"]),
     (GOOD + "tactile: {skin: {torque_stiffness_Nm_per_rad: [.inf, 0.1, 0.1]}}\n",
      ["scene.yaml", "tactile.skin.torque_stiffness_Nm_per_rad", "finite"]),
+    (GOOD + "tactile: {skin: {hunt_crossley_dissipation_s_per_m: -5}}\n",
+     ["scene.yaml", "tactile.skin.hunt_crossley_dissipation_s_per_m", "not negative"]),
     (GOOD + "time_step_s: .nan\n", ["scene.yaml", "time_step_s", "finite"]),
     (GOOD + "duration_s: .inf\n", ["scene.yaml", "duration_s", "finite"]),
     (GOOD + "tactile: {update_period_s: .inf}\n", ["scene.yaml", "tactile.update_period_s"]),

@@ -182,6 +182,30 @@ def test_held_grasp_is_stable_without_rattling(held_grasp):
         assert rise == pytest.approx(expected, rel=0.15)
 
 
+def test_gripper_holds_the_cylinder_without_rattling():
+    """Chapter 2's wrap (four modules on a rigid cylinder, tendon tension constant, the
+    operator's hand still) settles. With the explicit bushing and the model file's contact
+    dissipation two skins rocked at 250-430 Hz (accelerometer std 1.8 m/s^2, gyroscope up
+    to 0.54 rad/s); the scene's implicit springs and lossy skin contact leave a residual
+    vibration of about 0.1 m/s^2 near 370 Hz on the right finger, five times the sensor
+    noise."""
+    s = scenario("gripper_cylinder", noise_free=True)
+    s.profiles = [p for p in s.profiles if p.port != "operator.yaw_rad"]
+    s.profiles.append(InputProfile(port="operator.yaw_rad", t_s=[0.0, 3.0], values=[[0.0], [0.0]]))
+    diagram, scene, sim = run(s, 3.0)
+    obj = diagram.GetOutputPort("object.state").Eval(sim.get_context())
+    assert np.linalg.norm(obj[7:10]) < 0.01 and np.linalg.norm(obj[10:13]) < 2e-3
+    for m in range(4):
+        marg = window(scene.logger.marg_array(m), 2.0, 3.0)
+        acc, gyro = marg[:, 1:4], marg[:, 4:7]
+        assert np.linalg.norm(acc.mean(axis=0)) == pytest.approx(GRAVITY_M_S2, rel=0.01)
+        assert acc.std(axis=0).max() < 0.15, f"module {m}'s accelerometer rattles"
+        assert np.abs(gyro).max() < 0.1, f"module {m}'s gyroscope sees the skin rock"
+        baro = window(scene.logger.baro_array(m), 2.0, 3.0)
+        assert np.ptp(baro[:, 1]) <= 2, "steady pressure in the held grasp"
+        assert baro[:, 2].mean() - s.tactile.barometer.baseline_kPa > 0.5, "every module loaded"
+
+
 def _angle_deg(R_a: RotationMatrix, R_b: RotationMatrix) -> float:
     return np.degrees(R_a.inverse().multiply(R_b).ToAngleAxis().angle())
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numba
 import numpy as np
+from pydrake.geometry import ProximityProperties, RoleAssign, SceneGraph
 from pydrake.math import RollPitchYaw
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import LinearBushingRollPitchYaw, ModelInstanceIndex
@@ -145,11 +146,11 @@ class SkinConfig:
     compliance: str = "bushing"
     """How the structure is simulated. ``"bushing"``: Drake's ``LinearBushingRollPitchYaw``,
     an explicit force element, stable only for short plant steps (the builder refuses steps
-    past :func:`max_bushing_step_s`, 1.2 ms for the defaults; `gripper_cylinder` and
-    `module_press` use 1 ms). ``"springs"``: the same stiffness and damping as nine compliant distance
-    constraints (three per axis, see :func:`skin_springs`) that SAP integrates implicitly,
-    stable at 5 ms steps (the arm and peg scenes take 2.5 ms: the grasp differs at 4–5 ms);
-    the two agree for small deflections."""
+    past :func:`max_bushing_step_s`, 1.2 ms for the defaults; `module_press` uses 1 ms).
+    ``"springs"``: the same stiffness and damping as nine compliant distance constraints
+    (three per axis, see :func:`skin_springs`) that SAP integrates implicitly, stable at 5 ms
+    steps (the arm and peg scenes take 2.5 ms: the grasp differs at 4–5 ms; the gripper
+    scene 1 ms); the two agree for small deflections."""
     force_stiffness_N_per_m: list[float] = field(default_factory=lambda: [4000.0] * 3)
     """Translational stiffness along S's x, y, z [N/m]."""
     torque_stiffness_Nm_per_rad: list[float] = field(default_factory=lambda: [0.1] * 3)
@@ -158,6 +159,11 @@ class SkinConfig:
     """Translational damping along S's x, y, z [N·s/m]."""
     torque_damping_Nms_per_rad: list[float] = field(default_factory=lambda: [1.2e-4] * 3)
     """Torsional damping about S's x, y, z [N·m·s/rad]."""
+    hunt_crossley_dissipation_s_per_m: float | None = None
+    """Hunt-Crossley dissipation of the skin's contact [s/m], replacing the model file's (5 s/m);
+    ``None`` keeps the file's. The chapter 2 gripper takes 300 (a lossy foam-like skin): at
+    5 s/m its four-contact wrap of a rigid cylinder rocks two skins at 250–430 Hz in a held
+    grasp (accelerometer std up to 1.5 m/s²), a vibration the real modules do not show."""
 
 
 @dataclass
@@ -642,6 +648,23 @@ def add_skin_compliance(plant: MultibodyPlant, instances: list[ModelInstanceInde
         for p_RP, p_SQ, stiffness, damping in skin_springs(config):
             plant.AddDistanceConstraint(rest.body(), X_MR.multiply(p_RP), skin, p_SQ,
                                         SPRING_LENGTH_M, stiffness, damping)
+
+
+def set_skin_dissipation(plant: MultibodyPlant, scene_graph: SceneGraph,
+                         instances: list[ModelInstanceIndex], dissipation_s_per_m: float,
+                         skin_body_name: str = "skin") -> None:
+    """Replace the Hunt-Crossley dissipation [s/m] of every skin's collision geometries."""
+    if not (math.isfinite(dissipation_s_per_m) and dissipation_s_per_m >= 0):
+        raise ValueError(f"hunt_crossley_dissipation_s_per_m must be finite and >= 0, "
+                         f"got {dissipation_s_per_m}")
+    inspector = scene_graph.model_inspector()
+    for instance in instances:
+        skin = plant.GetBodyByName(skin_body_name, instance)
+        for geometry_id in plant.GetCollisionGeometriesForBody(skin):
+            props = ProximityProperties(inspector.GetProximityProperties(geometry_id))
+            props.UpdateProperty("material", "hunt_crossley_dissipation",
+                                 float(dissipation_s_per_m))
+            scene_graph.AssignRole(plant.get_source_id(), geometry_id, props, RoleAssign.kReplace)
 
 
 def max_bushing_step_s(plant: MultibodyPlant, instances: list[ModelInstanceIndex],

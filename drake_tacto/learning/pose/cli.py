@@ -116,9 +116,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=int, default=None, help="camera frames per run")
     p.add_argument("--objects", nargs="*", default=None,
                    help="cylinder_57 cylinder_65 cylinder_80 (default: all)")
-    p.add_argument("--hold-grasp", action="store_true",
-                   help="hold the tendon tensions once the grasp is stable instead of "
-                        "regulating the pressure during the turns")
+    p.add_argument("--hold-grasp", action=argparse.BooleanOptionalAction, default=True,
+                   help="hold the tendon tensions once the grasp is stable (default); "
+                        "--no-hold-grasp keeps regulating the pressure during the turns")
     p.set_defaults(func=_dataset)
 
     for name, func, text in (("train", _train, "train one model and save it (safetensors)"),

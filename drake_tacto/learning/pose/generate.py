@@ -60,12 +60,14 @@ class OperatorConfig:
     """Amplitude of the hand's tremor [rad]."""
     tremor_hz: list[float] = field(default_factory=lambda: [3.0, 7.0])
     """Range of the tremor frequency [Hz]."""
-    axis_offset_m: list[float] = field(default_factory=lambda: [0.008, 0.012])
+    axis_offset_m: list[float] = field(default_factory=lambda: [0.0095, 0.0105])
     """Range of the distance between the hand's turning axis and the object's axis [m],
-    drawn per run: turning about an offset axis shifts the object between the fingers."""
-    axis_direction_rad: list[float] = field(default_factory=lambda: [-0.3, 0.3])
-    """Range of the offset's direction in the object frame [rad] (0: toward the fingertips;
-    a person's grip habit is consistent, so the direction varies little between runs)."""
+    drawn per run: turning about an offset axis shifts the object between the fingers.
+    One operator's grip habit is consistent: with 8–12 mm, the first fold's models (three
+    runs) met runs whose shift per radian differed by half, and missed them by 0.05–0.07 rad
+    on average (9-run probe, session 16: compact GRU R² 0.75 → 0.78 with the habit fixed)."""
+    axis_direction_rad: list[float] = field(default_factory=lambda: [-0.05, 0.05])
+    """Range of the offset's direction in the object frame [rad] (0: toward the fingertips)."""
 
 
 @dataclass
@@ -93,10 +95,14 @@ class GraspConfig:
     offering it for a power grasp does, so that both phalanges of each finger wrap it and
     all four modules carry load (centred between the joints instead, the 57 and 65 mm
     cylinders were pinched by the distal phalanges alone)."""
-    hold_after_settle: bool = False
+    hold_after_settle: bool = True
     """Stop the pressure loop when the operator starts (``settle_s``) and hold each tendon
-    tension where the stable grasp left it; ``False``: the loop keeps regulating the
-    pressure during the turns (the thesis does not say which its fuzzy controller did)."""
+    tension where the stable grasp left it, so that the turns show in the pressures instead
+    of in the unobserved tendon tensions; ``False``: the loop keeps regulating the pressure
+    during the turns, and the pressures then depend on how long the loop has been correcting
+    (9-run probe, session 16: compact GRU R² 0.78 regulated, 0.85 held; tuned ridge 0.76 and
+    0.78). The thesis' fuzzy controller reacted to slip (micro-vibration), which a stable
+    grasp does not show."""
 
 
 @dataclass
