@@ -23,7 +23,7 @@ def test_bench_measures_every_scene(tmp_path):
     for r in results.values():
         assert r["bare"] > 0 and r["full"] > 0
     text = out.read_text()
-    assert "| arm_cuboid | 2.5 ms, springs |" in text and "| gripper_cylinder | 1 ms, bushing |" in text
+    assert "| arm_cuboid | 2.5 ms, springs |" in text and "| gripper_cylinder | 1 ms, springs |" in text
     assert "| arm_cuboid (reference) | 1 ms, bushing |" in text
     assert "| arm_cuboid (reference) | 4 ms, springs |" in text
     assert "| peg_curved | 2.5 ms, springs |" in text and "| module_press | 1 ms, bushing |" in text
