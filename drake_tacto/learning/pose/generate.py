@@ -13,8 +13,9 @@ Why the yaw is observable: the sensors never see the object's pose. Turning the 
 cylinder drags the skins through friction (shear and twist of the compliant structures,
 which tilt the MARG chips, changing what their accelerometers and magnetometers read),
 shifts the object between the fingers (the underactuated phalanges re-settle, changing the
-modules' pressures and orientations), and the moves themselves show as gyroscope and
-micro-vibration transients. These responses depend on where the object has been turned to
+modules' pressures and orientations; the largest share: with the turning axis 1 mm off
+the object's instead of 10, a compact GRU's R² fell from 0.78 to 0.45), and the moves
+themselves show as gyroscope and micro-vibration transients. These responses depend on where the object has been turned to
 and on how it got there, which is what the windowed models learn. The mapping is only
 learnable across runs because the runs share one rig: the same four modules (baselines,
 biases, hard iron: ``device_seed``) and an operator with a consistent grip habit.
