@@ -37,7 +37,7 @@ underactuated_gripper:
 # The skins' compliance as implicit springs, and a lossy skin contact (Hunt-Crossley 300 s/m
 # against the model file's 5): with the explicit bushing and 5 s/m the four-contact wrap of
 # the rigid cylinder rocked two skins at 250-430 Hz while held still (accelerometer std up
-# to 1.5 m/s^2, against 0.08 now), and every turn rattled them.
+# to 1.8 m/s^2, against 0.1 now), and every turn rattled them.
 tactile:
   skin: {compliance: springs, hunt_crossley_dissipation_s_per_m: 300.0}
 operator:

@@ -379,6 +379,10 @@ def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
     rules.append(("tactile.skin.hunt_crossley_dissipation_s_per_m",
                   hc is None or (math.isfinite(hc) and hc >= 0),
                   "must be finite and not negative [s/m] (or null: the model file's)"))
+    rules.append(("tactile.skin.hunt_crossley_dissipation_s_per_m",
+                  hc is None or s.discrete_contact_approximation in ("lagged", "similar"),
+                  f"is not used by discrete_contact_approximation "
+                  f"{s.discrete_contact_approximation!r} (only by 'lagged' and 'similar')"))
     if skin.compliance == "springs" and len(skin.force_damping_Ns_per_m) == 3 \
             and len(skin.torque_damping_Nms_per_rad) == 3:
         # The springs along axis a also carry the torsional damping about a + 2.

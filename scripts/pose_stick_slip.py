@@ -2,7 +2,7 @@
 
 Simulates one dataset-like run (the rig of ``drake-tacto pose dataset``: pressure grasp,
 randomised operator), samples the object's yaw and every skin's deflection on its mount
-(the bushing's in-plane shear [mm] and twist about the skin normal [rad]; true states, not
+(the compliant structure's in-plane shear [mm] and twist about the skin normal [rad]; true states, not
 sensor readings) and prints:
 
 - the elastic share: std of the in-plane shear over (object radius x std of the yaw), i.e.

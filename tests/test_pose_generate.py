@@ -34,6 +34,9 @@ def test_run_has_the_rigs_streams_and_rates(record, tmp_path):
     again = read_run(path)
     np.testing.assert_array_equal(again.camera_yaw_rad, record.camera_yaw_rad)
     assert again.meta["seed"] == 4 and again.meta["object"]["diameter_m"] == 0.057
+    # The scene's physics is recorded beside the generator's configuration.
+    assert again.meta["scene"]["skin"]["compliance"] == "springs"
+    assert again.meta["scene"]["skin"]["hunt_crossley_dissipation_s_per_m"] == 300.0
     report = align_run(again, "run").report
     assert report.mean_label_offset_s < 0.003  # the thesis: within 3 ms
 

@@ -122,6 +122,8 @@ def test_skin_dissipation_replaces_the_model_files(tmp_path):
     assert dissipation(GOOD) == (5.0, 1.0e6)  # models/sdf/tactile_module.sdf
     text = GOOD + "tactile: {skin: {hunt_crossley_dissipation_s_per_m: 300.0}}\n"
     assert dissipation(text) == (300.0, 1.0e6)  # the rest of the skin's properties stay
+    assert dissipation(GOOD + "tactile: {skin: {hunt_crossley_dissipation_s_per_m: null}}\n") \
+        == (5.0, 1.0e6)
 
 
 @pytest.mark.parametrize("text, words", [
@@ -175,6 +177,9 @@ def test_skin_dissipation_replaces_the_model_files(tmp_path):
      ["scene.yaml", "tactile.skin.torque_stiffness_Nm_per_rad", "finite"]),
     (GOOD + "tactile: {skin: {hunt_crossley_dissipation_s_per_m: -5}}\n",
      ["scene.yaml", "tactile.skin.hunt_crossley_dissipation_s_per_m", "not negative"]),
+    (GOOD + "discrete_contact_approximation: sap\n"
+     "tactile: {skin: {hunt_crossley_dissipation_s_per_m: 300}}\n",
+     ["scene.yaml", "tactile.skin.hunt_crossley_dissipation_s_per_m", "'sap'"]),
     (GOOD + "time_step_s: .nan\n", ["scene.yaml", "time_step_s", "finite"]),
     (GOOD + "duration_s: .inf\n", ["scene.yaml", "duration_s", "finite"]),
     (GOOD + "tactile: {update_period_s: .inf}\n", ["scene.yaml", "tactile.update_period_s"]),

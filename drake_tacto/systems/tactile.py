@@ -136,7 +136,8 @@ SKIN_COMPLIANCES = ("bushing", "springs")
 
 @dataclass
 class SkinConfig:
-    """The compliant structure that ties a module's skin to its mount.
+    """The compliant structure that ties a module's skin to its mount, and the skin's contact
+    dissipation.
 
     Stiffness and damping act between the mount's ``skin_rest`` frame and the skin body
     frame S (axes x, y along the contact surface, z its outward normal); the defaults give
@@ -160,10 +161,15 @@ class SkinConfig:
     torque_damping_Nms_per_rad: list[float] = field(default_factory=lambda: [1.2e-4] * 3)
     """Torsional damping about S's x, y, z [N·m·s/rad]."""
     hunt_crossley_dissipation_s_per_m: float | None = None
-    """Hunt-Crossley dissipation of the skin's contact [s/m], replacing the model file's (5 s/m);
-    ``None`` keeps the file's. The chapter 2 gripper takes 300 (a lossy foam-like skin): at
-    5 s/m its four-contact wrap of a rigid cylinder rocks two skins at 250–430 Hz in a held
-    grasp (accelerometer std up to 1.5 m/s²), a vibration the real modules do not show."""
+    """Hunt-Crossley dissipation of the skin's contact [s/m], a property of the skin's
+    collision geometry (not of the structure above) that replaces the module model's (5 s/m
+    in tactile_module.sdf); ``None`` keeps the model's. Used by the ``lagged`` and
+    ``similar`` approximations only (``sap`` has its own dissipation; the scene refuses the
+    pair). The chapter 2 gripper takes 300 (a lossy foam-like skin): with 5 s/m and the
+    explicit bushing, its four-contact wrap of a rigid cylinder rocked two skins at
+    250–430 Hz in a held grasp (accelerometer std up to 1.8 m/s², 0.1 now). At 300 s/m the
+    damping equals the elastic force at 3.3 mm/s of normal approach, so a skin that is
+    pressed or released at such speeds reads more, or less, than at rest."""
 
 
 @dataclass

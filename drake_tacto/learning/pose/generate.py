@@ -14,9 +14,10 @@ cylinder drags the skins through friction (shear and twist of the compliant stru
 which tilt the MARG chips, changing what their accelerometers and magnetometers read),
 shifts the object between the fingers (the underactuated phalanges re-settle, changing the
 modules' pressures and orientations; the largest share: with the turning axis 1 mm off
-the object's instead of 10, a compact GRU's R² fell from 0.78 to 0.45), and the moves
-themselves show as gyroscope and micro-vibration transients. These responses depend on where the object has been turned to
-and on how it got there, which is what the windowed models learn. The mapping is only
+the object's instead of 10, a compact GRU's R² fell from 0.78 to 0.45 on a 9-run probe
+with the earlier contact model and the regulating grasp loop), and the moves themselves
+show as gyroscope and micro-vibration transients. These responses depend on where the
+object has been turned to and on how it got there, which is what the windowed models learn. The mapping is only
 learnable across runs because the runs share one rig: the same four modules (baselines,
 biases, hard iron: ``device_seed``) and an operator with a consistent grip habit.
 """
@@ -66,7 +67,8 @@ class OperatorConfig:
     drawn per run: turning about an offset axis shifts the object between the fingers.
     One operator's grip habit is consistent: with 8–12 mm, the first fold's models (three
     runs) met runs whose shift per radian differed by half, and missed them by 0.05–0.07 rad
-    on average (9-run probe, session 16: compact GRU R² 0.75 → 0.78 with the habit fixed)."""
+    on average (9-run probe, session 16, earlier contact model: compact GRU R² 0.75 → 0.78
+    with the habit fixed)."""
     axis_direction_rad: list[float] = field(default_factory=lambda: [-0.05, 0.05])
     """Range of the offset's direction in the object frame [rad] (0: toward the fingertips)."""
 
@@ -101,8 +103,8 @@ class GraspConfig:
     tension where the stable grasp left it, so that the turns show in the pressures instead
     of in the unobserved tendon tensions; ``False``: the loop keeps regulating the pressure
     during the turns, and the pressures then depend on how long the loop has been correcting
-    (9-run probe, session 16: compact GRU R² 0.78 regulated, 0.85 held; tuned ridge 0.76 and
-    0.78). The thesis' fuzzy controller reacted to slip (micro-vibration), which a stable
+    (9-run probe, session 16, earlier contact model: compact GRU R² 0.78 regulated, 0.85
+    held; tuned ridge 0.76 and 0.78). The thesis' fuzzy controller reacted to slip (micro-vibration), which a stable
     grasp does not show."""
 
 
@@ -292,6 +294,10 @@ def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed:
         "object": {"name": object_name, "diameter_m": OBJECTS.get(object_name)},
         "modules": list(scenario.modules),
         "config": json.loads(json.dumps(asdict(config))),
+        # The scene file's physics, which GenerateConfig names but does not hold.
+        "scene": {"time_step_s": scenario.time_step_s,
+                  "discrete_contact_approximation": scenario.discrete_contact_approximation,
+                  "skin": json.loads(json.dumps(asdict(scenario.tactile.skin)))},
     }
     return RunRecord(camera_t_s=t_frames, camera_yaw_rad=yaw, modules=modules, meta=meta)
 
