@@ -17,9 +17,10 @@ modules' pressures and orientations; the largest share: with the turning axis 1 
 the object's instead of 10, a compact GRU's R² fell from 0.78 to 0.45 on a 9-run probe
 with the earlier contact model and the regulating grasp loop), and the moves themselves
 show as gyroscope and micro-vibration transients. These responses depend on where the
-object has been turned to and on how it got there, which is what the windowed models learn. The mapping is only
-learnable across runs because the runs share one rig: the same four modules (baselines,
-biases, hard iron: ``device_seed``) and an operator with a consistent grip habit.
+object has been turned to and on how it got there, which is what the windowed models
+learn. The mapping is only learnable across runs because the runs share one rig: the same
+four modules (baselines, biases, hard iron: ``device_seed``) and an operator with a
+consistent grip habit.
 """
 
 import json
@@ -104,8 +105,8 @@ class GraspConfig:
     of in the unobserved tendon tensions; ``False``: the loop keeps regulating the pressure
     during the turns, and the pressures then depend on how long the loop has been correcting
     (9-run probe, session 16, earlier contact model: compact GRU R² 0.78 regulated, 0.85
-    held; tuned ridge 0.76 and 0.78). The thesis' fuzzy controller reacted to slip (micro-vibration), which a stable
-    grasp does not show."""
+    held; tuned ridge 0.76 and 0.78). The thesis' fuzzy controller reacted to slip
+    (micro-vibration), which a stable grasp does not show."""
 
 
 @dataclass
