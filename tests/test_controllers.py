@@ -12,28 +12,39 @@ from pydrake.trajectories import PiecewisePolynomial
 from drake_tacto.builder import build_scene
 from drake_tacto.scene import InputProfile
 from drake_tacto.simulate import build_driven_diagram
-from drake_tacto.systems.controllers import PressureGraspController
+from drake_tacto.systems.controllers import PressureGraspController, tendon_excursion_matrix
 
 
-def _grasp_tensions(yaw_rad, duration_s, rises=None, **controller):
+def _grasp_tensions(yaw_rad, duration_s, rises=None, states=None, **controller):
     """The gripper closing on the cylinder under pressure feedback while the operator follows
     ``yaw_rad`` (a trajectory [rad]); the tensions [N] every 10 ms. ``rises``, a dict, gets
-    each module's pressure rise [kPa] at the end."""
+    each module's pressure rise [kPa] at the end; ``states``, a list, gets the gripper's
+    (R, positions and velocities every 10 ms)."""
     s = scenario("gripper_cylinder", noise_free=True)
     scene = build_scene(s)
     builder = DiagramBuilder()
     inner = builder.AddSystem(scene.diagram)
     bank = scene.sensors
+    R = tendon_excursion_matrix(scene.plant, scene.plant.GetModelInstanceByName("gripper"),
+                                s.underactuated_gripper)
+    tendon = controller.get("tendon_stiffness_N_m") is not None
+    if tendon:
+        controller["excursion_m_per_rad"] = R
     grasp = builder.AddSystem(PressureGraspController(
         baro_layout=bank.baro_layout, fingers=[0, 0, 1, 1],
         update_period_s=bank.update_period_s, **controller))
-    builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port())
+    builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port(0))
+    if tendon:
+        builder.Connect(inner.GetOutputPort("gripper.state"), grasp.GetInputPort("gripper_state"))
     builder.Connect(grasp.get_output_port(), inner.GetInputPort("gripper.tension_N"))
     builder.Connect(builder.AddSystem(TrajectorySource(yaw_rad)).get_output_port(),
                     inner.GetInputPort("operator.yaw_rad"))
     log = LogVectorOutput(grasp.get_output_port(), builder, 0.01)
+    q_log = LogVectorOutput(inner.GetOutputPort("gripper.state"), builder, 0.01)
     sim = Simulator(builder.Build())
     sim.AdvanceTo(duration_s)
+    if states is not None:
+        states.extend([R, q_log.FindLog(sim.get_context()).data()])
     if rises is not None:
         rises.update({m: inner.GetOutputPort(f"{m}.barometer").Eval(
             inner.GetMyContextFromRoot(sim.get_context()))[2] - s.tactile.barometer.baseline_kPa
@@ -74,6 +85,39 @@ def test_pressure_grasp_holds_its_tensions_from_hold_time():
         PressureGraspController(baro_layout=build_scene(scenario("gripper_cylinder")).sensors
                                 .baro_layout, fingers=[0, 0, 1, 1], update_period_s=0.0025,
                                 close_time_s=0.2, hold_from_s=0.1)
+
+
+def test_held_tendon_is_a_spring_from_the_servos_spool():
+    turn = PiecewisePolynomial.FirstOrderHold([0.0, 0.5, 0.9, 1.2], [[0.0, 0.0, 0.3, 0.3]])
+    k, c = 50000.0, 100.0
+    states = []
+    t, tension = _grasp_tensions(turn, 1.2, states=states, hold_from_s=0.5,
+                                 tendon_stiffness_N_m=k, tendon_damping_Ns_m=c)
+    R, x = states
+    nq = R.shape[1]
+    s_m, sdot_m_s = R @ x[:nq], R @ x[nq:]  # each finger's tendon excursion and its rate
+    late = t > 0.52
+    # The turn moves the fingers, and the tendons answer: closing slackens, opening stretches,
+    # as a spring-damper from the spool's hold, sample by sample.
+    assert np.ptp(tension[:, late], axis=1).min() > 0.3, np.ptp(tension[:, late], axis=1)
+    assert np.all(tension[:, late] > 1.0)
+    dT = tension[:, late] - tension[:, late][:, :1]
+    expected = (-k * (s_m[:, late] - s_m[:, late][:, :1])
+                - c * (sdot_m_s[:, late] - sdot_m_s[:, late][:, :1]))
+    np.testing.assert_allclose(dT, expected, atol=1e-6)
+    layout = build_scene(scenario("gripper_cylinder")).sensors.baro_layout
+    with pytest.raises(ValueError, match="hold_from_s"):
+        PressureGraspController(baro_layout=layout, fingers=[0, 0, 1, 1],
+                                update_period_s=0.0025, tendon_stiffness_N_m=k,
+                                excursion_m_per_rad=R)
+    with pytest.raises(ValueError, match="excursion_m_per_rad"):
+        PressureGraspController(baro_layout=layout, fingers=[0, 0, 1, 1],
+                                update_period_s=0.0025, hold_from_s=0.5,
+                                tendon_stiffness_N_m=k)
+    with pytest.raises(ValueError, match="tendon_stiffness_N_m"):
+        PressureGraspController(baro_layout=layout, fingers=[0, 0, 1, 1],
+                                update_period_s=0.0025, hold_from_s=0.5,
+                                tendon_stiffness_N_m=-1.0, excursion_m_per_rad=R)
 
 
 def _arm_step(q_step_rad: np.ndarray, duration_s: float):

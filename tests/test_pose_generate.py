@@ -1,8 +1,11 @@
 """The simulated chapter 2 rig: grasp under pressure feedback, operator moves, logged streams."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
+from pydrake.trajectories import PiecewisePolynomial
 
 from drake_tacto.learning.pose.align import align_run
 from drake_tacto.learning.pose.dataset import read_run, write_run
@@ -109,6 +112,33 @@ def test_held_object_keeps_its_height_and_shifts_with_the_hand():
     assert np.ptp(p_WO[2]) < 0.002
     # Turning about an axis offset from the object's shifts it across the grasp with the yaw.
     assert abs(np.corrcoef(p_WO[1], yaw)[0, 1]) > 0.8
+
+
+def _distal_after_a_turn_and_back(tendon_stiffness_N_m):
+    """Distal joint angles [rad] (left, right) of the gripper holding the 57 mm cylinder after
+    the operator turned it 0.45 rad one way and back to rest."""
+    config = GenerateConfig()
+    config.grasp = replace(config.grasp, tendon_stiffness_N_m=tendon_stiffness_N_m)
+    turn = PiecewisePolynomial.FirstOrderHold([0, 1.5, 2.5, 3.5, 4.0], [[0, 0, 0.45, 0, 0]])
+    rig = build_rig(config, "cylinder_57", np.random.default_rng(3), device_seed=0,
+                    duration_s=4.0, yaw_profile=turn)
+    simulator = Simulator(rig.builder.Build())
+    simulator.AdvanceTo(4.0)
+    plant = rig.scene.plant
+    q = plant.GetPositions(plant.GetMyContextFromRoot(simulator.get_context()),
+                           plant.GetModelInstanceByName("gripper"))
+    return q[1], q[3]
+
+
+def test_held_tendons_give_the_fingers_one_shape_for_one_object_position():
+    # The fingers are mirror images, so the left distal after a turn to one side and back
+    # is the right distal after the same turn to the other side: their difference is how
+    # much the fingers' shape remembers of the path (the object is back where it started).
+    left, right = _distal_after_a_turn_and_back(50000.0)
+    assert abs(left - right) < 0.1, (left, right)
+    # Held at constant tension the fingers keep whatever wrap the turn left them.
+    left, right = _distal_after_a_turn_and_back(None)
+    assert abs(left - right) > 0.15, (left, right)
 
 
 def test_a_new_dataset_sets_the_earlier_runs_aside(tmp_path):

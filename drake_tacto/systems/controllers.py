@@ -127,6 +127,23 @@ def add_tendon_drive(builder: DiagramBuilder, plant: MultibodyPlant,
     return clip.get_input_port()
 
 
+def tendon_excursion_matrix(plant: MultibodyPlant, instance: ModelInstanceIndex,
+                            config: UnderactuatedGripperConfig) -> np.ndarray:
+    """(2, nq) tendon moment arms [m]: row f times the instance's positions q [rad] gives
+    finger f's tendon excursion s [m] (how much tendon closing the finger has pulled in)."""
+    # The instance's positions in plant order (GetPositions(context, instance) keeps it).
+    starts = sorted(plant.get_joint(j).position_start() + k
+                    for j in plant.GetJointIndices(instance)
+                    for k in range(plant.get_joint(j).num_positions()))
+    R = np.zeros((2, len(starts)))
+    for actuator in _actuators(plant, instance):
+        joint = actuator.joint()
+        finger = 0 if joint.name().startswith("left") else 1
+        r = config.r_distal_m if "distal" in joint.name() else config.r_proximal_m
+        R[finger, starts.index(joint.position_start())] = r
+    return R
+
+
 def add_operator_hand(plant: MultibodyPlant, object_instance: ModelInstanceIndex,
                       config: OperatorConfig) -> ModelInstanceIndex:
     """Add the operator's hand and its grip on the object (before Finalize()).
@@ -174,6 +191,7 @@ class PressureGraspController(LeafSystem):
         name: PressureGraspController
         input_ports:
         - baro_samples
+        - gripper_state (with tendon_stiffness_N_m)
         output_ports:
         - tension_N
 
@@ -182,44 +200,97 @@ class PressureGraspController(LeafSystem):
     before ``close_time_s``, and at least one sample each): tension grows until the rise reaches ``target_rise_kPa`` and
     then holds the grasp force there (the thesis used a fuzzy controller on pressure and
     micro-vibration; an integral pressure loop gives the same stable grasp). One update per
-    sensor period. With ``hold_from_s`` the loop stops at that time and each tension stays
-    where the loop left it (an actuator holding its torque once the grasp is stable).
+    sensor period. With ``hold_from_s`` the loop stops at that time: without
+    ``tendon_stiffness_N_m`` each tension stays where the loop left it (an actuator holding
+    its torque); with it, the servo holds its spool where it is and the tendon stretches, so
+    that ``T = T_hold - k (s - s_hold) - c ds/dt`` (clipped to [0, limit]) with the tendon
+    excursion ``s = r_p q_p + r_d q_d`` [m] of each finger read from the ``gripper_state``
+    input (the gripper instance's positions and velocities) every time the plant asks.
     """
 
     def __init__(self, *, baro_layout: BlockLayout, fingers: list[int], update_period_s: float,
                  close_time_s: float = 0.2, target_rise_kPa: float = 3.0,
                  gain_N_per_kPa_s: float = 40.0, approach_rate_N_s: float = 20.0,
-                 tension_limit_N: float = 40.0, hold_from_s: float | None = None) -> None:
+                 tension_limit_N: float = 40.0, hold_from_s: float | None = None,
+                 tendon_stiffness_N_m: float | None = None,
+                 tendon_damping_Ns_m: float = 0.0,
+                 excursion_m_per_rad: np.ndarray | None = None) -> None:
+        """``excursion_m_per_rad``: (2, n_joints) tendon moment arms [m] of each finger at
+        each joint of ``gripper_state`` (the tendon drive's gain, transposed); needed with
+        ``tendon_stiffness_N_m`` [N/m]."""
         super().__init__()
         if len(fingers) != baro_layout.n_modules:
             raise ValueError("fingers needs one finger index (0 or 1) per module")
         if hold_from_s is not None and hold_from_s <= close_time_s:
             raise ValueError(f"hold_from_s={hold_from_s} must come after close_time_s="
                              f"{close_time_s}")
+        if tendon_stiffness_N_m is not None:
+            if hold_from_s is None:
+                raise ValueError("tendon_stiffness_N_m acts on the held grasp: set hold_from_s")
+            if not (math.isfinite(tendon_stiffness_N_m) and tendon_stiffness_N_m > 0):
+                raise ValueError(f"tendon_stiffness_N_m={tendon_stiffness_N_m} must be > 0")
+            if not (math.isfinite(tendon_damping_Ns_m) and tendon_damping_Ns_m >= 0):
+                raise ValueError(f"tendon_damping_Ns_m={tendon_damping_Ns_m} must be >= 0")
+            if excursion_m_per_rad is None or np.shape(excursion_m_per_rad)[0] != 2:
+                raise ValueError("tendon_stiffness_N_m needs excursion_m_per_rad, shape "
+                                 "(2, n_joints)")
         self._hold = math.inf if hold_from_s is None else float(hold_from_s)
         self._layout = baro_layout
         self._fingers = np.asarray(fingers)
         self._close, self._target = close_time_s, target_rise_kPa
         self._gain, self._approach = gain_N_per_kPa_s, approach_rate_N_s
         self._limit, self._dt = tension_limit_N, update_period_s
+        self._k, self._c = tendon_stiffness_N_m, tendon_damping_Ns_m
         n = baro_layout.n_modules
         self.DeclareVectorInputPort("baro_samples", baro_layout.size)
-        # State: tension (2), baseline sum (n), baseline count (n).
-        self._state = self.DeclareDiscreteState(np.zeros(2 + 2 * n))
+        # State: tension (2), baseline sum (n), baseline count (n), then with a tendon
+        # stiffness: excursion at the hold (2), held flag (1).
+        extra = 3 if self._k is not None else 0
+        self._state = self.DeclareDiscreteState(np.zeros(2 + 2 * n + extra))
         self.DeclarePeriodicDiscreteUpdateEvent(update_period_s, 0.0, self._update)
+        if self._k is None:
+            self.DeclareVectorOutputPort(
+                "tension_N", 2,
+                lambda c, o: o.SetFromVector(c.get_discrete_state(0).value()[:2]),
+                prerequisites_of_calc={self.discrete_state_ticket(self._state)})
+            return
+        self._R = np.asarray(excursion_m_per_rad, dtype=float)
+        nq = self._R.shape[1]
+        self._q_port = self.DeclareVectorInputPort("gripper_state", 2 * nq)
         self.DeclareVectorOutputPort(
-            "tension_N", 2, lambda c, o: o.SetFromVector(c.get_discrete_state(0).value()[:2]),
-            prerequisites_of_calc={self.discrete_state_ticket(self._state)})
+            "tension_N", 2, self._calc_tension,
+            prerequisites_of_calc={self.discrete_state_ticket(self._state),
+                                   self._q_port.ticket()})
+
+    def _excursion_m(self, context: Context) -> np.ndarray:
+        q = self._q_port.Eval(context)[: self._R.shape[1]]
+        return self._R @ q
+
+    def _calc_tension(self, context: Context, output: object) -> None:
+        x = context.get_discrete_state(self._state).value()
+        if x[-1] > 0.5:  # held: the tendon is a spring-damper from the spool's hold
+            qv = self._q_port.Eval(context)
+            nq = self._R.shape[1]
+            tension = (x[:2] - self._k * (self._R @ qv[:nq] - x[-3:-1])
+                       - self._c * (self._R @ qv[nq:]))
+            output.SetFromVector(np.clip(tension, 0.0, self._limit))
+        else:
+            output.SetFromVector(x[:2])
 
     def _update(self, context: Context, discrete_state: object) -> None:
         if context.get_time() >= self._hold:
-            return  # the discrete state keeps its value
+            if self._k is not None and context.get_discrete_state(self._state).value()[-1] < 0.5:
+                x = context.get_discrete_state(self._state).value().copy()
+                x[-3:-1] = self._excursion_m(context)
+                x[-1] = 1.0
+                discrete_state.get_mutable_vector(self._state).SetFromVector(x)
+            return  # otherwise the discrete state keeps its value
         x = context.get_discrete_state(self._state).value().copy()
         n = self._layout.n_modules
         counts, data = self._layout.unpack(self.get_input_port(0).Eval(context))
         kpa = np.array([data[m, : counts[m], 2].mean() if counts[m] else np.nan
                         for m in range(n)])
-        base_sum, base_n = x[2:2 + n], x[2 + n:]
+        base_sum, base_n = x[2:2 + n], x[2 + n:2 + 2 * n]
         # Closing waits for a baseline sample of every module, however early close_time_s is.
         if context.get_time() < self._close or not np.all(base_n > 0):
             ok = np.isfinite(kpa)

@@ -3,6 +3,7 @@ import of real recordings."""
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -21,6 +22,10 @@ def _dataset(args: argparse.Namespace) -> int:
     if args.objects:
         config.objects = args.objects
     config.grasp.hold_after_settle = args.hold_grasp
+    if args.tendon_stiffness is not None:
+        if not (args.tendon_stiffness >= 0 and math.isfinite(args.tendon_stiffness)):
+            raise SystemExit(f"--tendon-stiffness {args.tendon_stiffness}: must be >= 0 [N/m]")
+        config.grasp.tendon_stiffness_N_m = args.tendon_stiffness or None
     paths = generate_dataset(args.out, seed=args.seed, config=config)
     print(f"wrote {len(paths)} runs to {args.out}")
     return 0
@@ -117,8 +122,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--objects", nargs="*", default=None,
                    help="cylinder_57 cylinder_65 cylinder_80 (default: all)")
     p.add_argument("--hold-grasp", action=argparse.BooleanOptionalAction, default=True,
-                   help="hold the tendon tensions once the grasp is stable (default); "
+                   help="hold the tendons once the grasp is stable (default); "
                         "--no-hold-grasp keeps regulating the pressure during the turns")
+    p.add_argument("--tendon-stiffness", type=float, default=None, metavar="N_PER_M",
+                   help="the held tendons' stiffness [N/m] (the servo holds its spool; "
+                        "default 50000); 0: hold the tensions themselves")
     p.set_defaults(func=_dataset)
 
     for name, func, text in (("train", _train, "train one model and save it (safetensors)"),

@@ -41,7 +41,7 @@ from drake_tacto.io import set_aside
 from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, write_run
 from drake_tacto.scene import OperatorConfig as HandConfig
 from drake_tacto.scene import Scenario, load_scenario
-from drake_tacto.systems.controllers import PressureGraspController
+from drake_tacto.systems.controllers import PressureGraspController, tendon_excursion_matrix
 from drake_tacto.systems.logger import SampleLogger
 
 OBJECTS: dict[str, float] = {"cylinder_57": 0.057, "cylinder_65": 0.065, "cylinder_80": 0.080}
@@ -101,12 +101,24 @@ class GraspConfig:
     cylinders were pinched by the distal phalanges alone)."""
     hold_after_settle: bool = True
     """Stop the pressure loop when the operator starts (``settle_s``) and hold each tendon
-    tension where the stable grasp left it, so that the turns show in the pressures instead
-    of in the unobserved tendon tensions; ``False``: the loop keeps regulating the pressure
+    where the stable grasp left it (see ``tendon_stiffness_N_m``), so that the turns show in
+    the pressures instead of in the loop's corrections; ``False``: the loop keeps regulating the pressure
     during the turns, and the pressures then depend on how long the loop has been correcting
     (9-run probe, session 16, earlier contact model: compact GRU R² 0.78 regulated, 0.85
     held; tuned ridge 0.76 and 0.78). The thesis' fuzzy controller reacted to slip
     (micro-vibration), which a stable grasp does not show."""
+    tendon_stiffness_N_m: float | None = 50000.0
+    """With ``hold_after_settle``: the servo holds its spool where the grasp left it and
+    each tendon is a spring of this stiffness [N/m] (a nylon or Dyneema line of ~0.15 m in
+    series with the servo's holding stiffness: 4e3–1e5), so that pushing a finger open
+    raises its tension and letting it close lowers it. ``None``: the tensions themselves
+    are held (a torque-holding actuator), which leaves each finger free to take any shape
+    that friction allows at the same joint torques: the 57 mm cylinder's fingers then kept
+    whichever wrap its first turn had left, and a model trained on one 57 mm run missed the
+    next (gradient boosting on the aligned samples, trained on run 000: R² 0.16 and −0.25
+    on runs 003 and 006 held in tension, 0.72 and 0.71 held in length; session 17)."""
+    tendon_damping_Ns_m: float = 100.0
+    """The held tendon's damping [N·s/m] (the line's and the servo's losses)."""
 
 
 @dataclass
@@ -220,12 +232,14 @@ class Rig:
 
 def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator,
               *, meshcat: object | None = None, duration_s: float | None = None,
-              device_seed: int | None = None, hand: HandConfig | None = None) -> Rig:
+              device_seed: int | None = None, hand: HandConfig | None = None,
+              yaw_profile: PiecewisePolynomial | None = None) -> Rig:
     """Scene + operator profile + pressure grasp controller + sample and pose logs.
 
     ``device_seed`` fixes the modules' constants (see :class:`GenerateConfig`); ``None``
     keeps ``config.device_seed``, or the scene's own setting when that is ``None`` too.
-    ``hand`` replaces the scene's operator hand (its grip stiffness and damping).
+    ``hand`` replaces the scene's operator hand (its grip stiffness and damping);
+    ``yaw_profile`` [rad] the operator's random moves (the draws are made all the same).
     """
     scenario = _object_scenario(config, object_name)
     if hand is not None:
@@ -241,17 +255,28 @@ def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator
     sensor_seed = int(rng.integers(2**31))
     scene = build_scene(scenario, seed=sensor_seed, meshcat=meshcat)
     inner = builder.AddNamedSystem("scene", scene.diagram)
+    moves = operator_profile(rng, config.operator, config.grasp.settle_s, duration)
     profile = builder.AddNamedSystem("operator_profile", TrajectorySource(
-        operator_profile(rng, config.operator, config.grasp.settle_s, duration)))
+        moves if yaw_profile is None else yaw_profile))
     builder.Connect(profile.get_output_port(), inner.GetInputPort("operator.yaw_rad"))
     bank = scene.sensors
     fingers = [0 if name.startswith("module_left") else 1 for name in scenario.modules]
+    held_tendon = (config.grasp.hold_after_settle
+                   and config.grasp.tendon_stiffness_N_m is not None)
     grasp = builder.AddNamedSystem("grasp_controller", PressureGraspController(
         baro_layout=bank.baro_layout, fingers=fingers, update_period_s=bank.update_period_s,
         close_time_s=config.grasp.close_time_s, target_rise_kPa=config.grasp.target_rise_kPa,
         tension_limit_N=scenario.underactuated_gripper.tension_limit_N,
-        hold_from_s=config.grasp.settle_s if config.grasp.hold_after_settle else None))
-    builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port())
+        hold_from_s=config.grasp.settle_s if config.grasp.hold_after_settle else None,
+        tendon_stiffness_N_m=config.grasp.tendon_stiffness_N_m if held_tendon else None,
+        tendon_damping_Ns_m=config.grasp.tendon_damping_Ns_m,
+        excursion_m_per_rad=tendon_excursion_matrix(
+            scene.plant, scene.plant.GetModelInstanceByName(scenario.underactuated_gripper.model),
+            scenario.underactuated_gripper)))
+    builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port(0))
+    if held_tendon:
+        builder.Connect(inner.GetOutputPort("gripper.state"),
+                        grasp.GetInputPort("gripper_state"))
     builder.Connect(grasp.get_output_port(), inner.GetInputPort("gripper.tension_N"))
     logger = SampleLogger.AddToBuilder(builder, inner.GetOutputPort("marg_samples"),
                                        inner.GetOutputPort("baro_samples"), sensors=bank)
