@@ -163,6 +163,11 @@ def test_a_models_provenance_names_the_modules_of_its_runs(record):
     meta = _provenance(Path("d"), [aligned])
     assert meta["device_seeds"] == [4] and record.meta["device_seed"] == 4
     assert meta["run_digests"] == {"000_cylinder_57_run0": aligned.digest()}
+    # ... and on the rig that made them (pose live warns on another).
+    [rig] = meta["rigs"]
+    assert rig["grasp"]["tendon_stiffness_N_m"] == 50000.0
+    assert rig["scene"]["skin"]["hunt_crossley_dissipation_s_per_m"] == 300.0
+    assert _provenance(Path("d"), [aligned, aligned])["rigs"] == [rig]
 
 
 def test_a_small_simulated_dataset_trains_and_no_channel_is_the_label(

@@ -1,5 +1,7 @@
 """The online yaw estimator in the Diagram equals the offline model on the same window."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -79,7 +81,7 @@ def test_online_estimate_equals_offline_prediction():
 def test_live_scene_writes_replay_with_estimate_and_plot(tmp_path):
     from test_replay import recorded_animations
 
-    from drake_tacto.learning.pose.live import run_live
+    from drake_tacto.learning.pose.live import RigMismatchWarning, run_live
     from drake_tacto.learning.pose.models import save_model
 
     n_features, window = 40, 8
@@ -89,8 +91,9 @@ def test_live_scene_writes_replay_with_estimate_and_plot(tmp_path):
     path = save_model(tmp_path / "ridge.safetensors", model)
     with pytest.raises(ValueError, match="extra.device_seeds"):  # which modules? unknown
         run_live(path, duration_s=2.2)
-    result = run_live(path, duration_s=2.2, device_seed=0, html=tmp_path / "live.html",
-                      plot=tmp_path / "live.png")
+    with pytest.warns(RigMismatchWarning, match="extra.rigs"):  # which rig? unknown
+        result = run_live(path, duration_s=2.2, device_seed=0, html=tmp_path / "live.html",
+                          plot=tmp_path / "live.png")
     assert len(result.t_s) >= 15 and np.all(np.isfinite(result.estimate_rad))
     assert abs(np.median(result.truth_rad) - np.pi / 2) < 0.1
     # The camera's labels carry the dataset's marker noise: two markers 39 mm apart, each
@@ -107,3 +110,27 @@ def test_live_scene_writes_replay_with_estimate_and_plot(tmp_path):
     frames = [key["time"] for track in clip["tracks"] for key in track["keys"]]
     assert min(frames) / clip["fps"] == pytest.approx(result.t_s[0], abs=1.5 / clip["fps"])
     assert (tmp_path / "live.png").stat().st_size > 10_000
+
+
+def test_live_warns_when_the_model_was_trained_on_another_rig(tmp_path):
+    import warnings
+
+    from drake_tacto.learning.pose.generate import current_rig_settings
+    from drake_tacto.learning.pose.live import RigMismatchWarning, run_live
+    from drake_tacto.learning.pose.models import save_model
+
+    n_features, window = 40, 8
+    model = build_model(ModelSpec("ridge", n_features, window),
+                        Standardizer(mean=np.zeros(n_features), std=np.ones(n_features)))
+    rig = current_rig_settings(GenerateConfig(), _object_scenario(GenerateConfig(), "cylinder_65"))
+    same = save_model(tmp_path / "same.safetensors", model,
+                      extra={"device_seeds": [0], "rigs": [rig]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RigMismatchWarning)
+        run_live(same, duration_s=0.1)
+    older = json.loads(json.dumps(rig))
+    older["grasp"]["tendon_stiffness_N_m"] = None  # trained with the tensions held
+    other = save_model(tmp_path / "other.safetensors", model,
+                       extra={"device_seeds": [0], "rigs": [older]})
+    with pytest.warns(RigMismatchWarning, match=r"grasp.tendon_stiffness_N_m: None -> 50000"):
+        run_live(other, duration_s=0.1)

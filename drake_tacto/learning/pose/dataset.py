@@ -38,6 +38,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -269,6 +270,18 @@ def _read_run(path: Path) -> RunRecord:
         ]
         record = RunRecord(archive[CAMERA_T_KEY], archive[CAMERA_YAW_KEY], modules, meta)
     return validate_record(record, str(path))
+
+
+def rig_settings(meta: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The rig that made a simulated run, from its metadata: the scene file and its physics,
+    the operator, camera and grasp (not the objects, run counts or seeds); None for a
+    recording or a run without them."""
+    config, scene = meta.get("config"), meta.get("scene")
+    if not isinstance(config, Mapping) or not isinstance(scene, Mapping):
+        return None
+    return json.loads(json.dumps({
+        "scene_file": config.get("scene"), "scene": scene, "operator": config.get("operator"),
+        "camera": config.get("camera"), "grasp": config.get("grasp")}))
 
 
 def list_runs(dataset_dir: str | os.PathLike[str]) -> list[Path]:

@@ -24,9 +24,10 @@ last fold's first-iteration model of each compared model. An earlier sweep's out
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import platform
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,7 +47,7 @@ from tqdm.auto import tqdm
 from drake_tacto.io import read_json_mapping, set_aside
 from drake_tacto.learning.pose import report
 from drake_tacto.learning.pose.align import AlignedRun, AlignmentConfig, align_files
-from drake_tacto.learning.pose.dataset import list_runs
+from drake_tacto.learning.pose.dataset import list_runs, rig_settings
 from drake_tacto.learning.pose.models import (
     LINEAR_KINDS,
     RECURRENT_KINDS,
@@ -589,6 +590,13 @@ def _resolve(config: EvalConfig | None, profile: str, device: str) -> tuple[Eval
     return config or EvalConfig.profile(profile), profile, str(resolve_device(device))
 
 
+def _distinct(items: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    seen: dict[str, dict[str, Any]] = {}
+    for item in items:
+        seen.setdefault(json.dumps(item, sort_keys=True), item)
+    return list(seen.values())
+
+
 def _provenance(dataset_dir: Path, runs: Sequence[AlignedRun], **extra: Any) -> dict[str, Any]:
     return {
         "dataset_dir": str(dataset_dir),
@@ -596,6 +604,8 @@ def _provenance(dataset_dir: Path, runs: Sequence[AlignedRun], **extra: Any) -> 
         "run_digests": {r.name: r.digest() for r in runs},
         "device_seeds": sorted({int(r.meta["device_seed"]) for r in runs
                                 if r.meta.get("device_seed") is not None}),
+        # Each distinct simulated rig of the runs (pose live checks that it runs on one).
+        "rigs": _distinct(rig for r in runs if (rig := rig_settings(r.meta)) is not None),
         "versions": {
             "python": platform.python_version(),
             "numpy": np.__version__,

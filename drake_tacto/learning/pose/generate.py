@@ -27,6 +27,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydrake.systems.analysis import Simulator
@@ -38,7 +39,7 @@ from tqdm import tqdm
 from drake_tacto import DIAGRAMS_DIR
 from drake_tacto.builder import build_scene
 from drake_tacto.io import set_aside
-from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, write_run
+from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, rig_settings, write_run
 from drake_tacto.scene import OperatorConfig as HandConfig
 from drake_tacto.scene import Scenario, load_scenario
 from drake_tacto.systems.controllers import PressureGraspController, tendon_excursion_matrix
@@ -284,6 +285,22 @@ def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator
     return Rig(builder, inner, scene, logger, pose_log, sensor_seed, duration)
 
 
+def scene_physics(scenario: Scenario) -> dict[str, Any]:
+    """The scene file's physics that a run depends on (which GenerateConfig names but does
+    not hold): plant step [s], contact approximation, skin settings."""
+    return {"time_step_s": scenario.time_step_s,
+            "discrete_contact_approximation": scenario.discrete_contact_approximation,
+            "skin": json.loads(json.dumps(asdict(scenario.tactile.skin)))}
+
+
+def current_rig_settings(config: GenerateConfig, scenario: Scenario) -> dict[str, Any]:
+    """:func:`rig_settings` of the runs that ``config`` on ``scenario`` makes now."""
+    settings = rig_settings({"config": json.loads(json.dumps(asdict(config))),
+                             "scene": scene_physics(scenario)})
+    assert settings is not None
+    return settings
+
+
 def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed: int,
                  ) -> RunRecord:
     """One run: grasp, operator moves, logs; deterministic in ``seed``."""
@@ -320,10 +337,7 @@ def simulate_run(config: GenerateConfig, object_name: str, run_index: int, seed:
         "object": {"name": object_name, "diameter_m": OBJECTS.get(object_name)},
         "modules": list(scenario.modules),
         "config": json.loads(json.dumps(asdict(config))),
-        # The scene file's physics, which GenerateConfig names but does not hold.
-        "scene": {"time_step_s": scenario.time_step_s,
-                  "discrete_contact_approximation": scenario.discrete_contact_approximation,
-                  "skin": json.loads(json.dumps(asdict(scenario.tactile.skin)))},
+        "scene": scene_physics(scenario),
     }
     return RunRecord(camera_t_s=t_frames, camera_yaw_rad=yaw, modules=modules, meta=meta)
 

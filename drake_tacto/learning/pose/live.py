@@ -7,6 +7,7 @@ the recording at the label time it estimates (the estimator runs ``lag_s`` behin
 plot shows both over time.
 """
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +18,13 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import Context, LeafSystem
 
 from drake_tacto.io import atomic_write, read_json_mapping, write_atomically
-from drake_tacto.learning.pose.generate import OBJECTS, GenerateConfig, build_rig, camera_labels
+from drake_tacto.learning.pose.generate import (
+    OBJECTS,
+    GenerateConfig,
+    build_rig,
+    camera_labels,
+    current_rig_settings,
+)
 from drake_tacto.learning.pose.models import load_model, sidecar_path, stored_alignment
 from drake_tacto.simulate import frame_camera
 from drake_tacto.systems.yaw_estimator import add_online_yaw_estimator
@@ -72,6 +79,33 @@ class LiveResult:
         return float(np.mean(np.abs(self.estimate_rad - self.camera_rad)))
 
 
+class RigMismatchWarning(UserWarning):
+    """The rig that ``pose live`` simulates differs from the one the model was trained on."""
+
+
+def _flat(tree: object, prefix: str = "") -> dict[str, object]:
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()}
+    return {prefix.rstrip("."): tree}
+
+
+def _check_rig(sidecar: Path, rigs: object, current: dict) -> None:
+    """Warn when the model's training runs came from another rig than the current one."""
+    if not isinstance(rigs, list) or not rigs:
+        warnings.warn(f"{sidecar}: key 'extra.rigs' is missing: the model's training runs do "
+                      "not say which rig made them, so the live rig may differ from theirs",
+                      RigMismatchWarning, stacklevel=3)
+        return
+    if current in rigs:
+        return
+    now, then = _flat(current), _flat(rigs[0])
+    changed = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
+    shown = ", ".join(f"{k}: {then.get(k)!r} -> {now.get(k)!r}" for k in changed[:4])
+    more = f" and {len(changed) - 4} more" if len(changed) > 4 else ""
+    warnings.warn(f"{sidecar}: the model was trained on another rig than the one simulated "
+                  f"now ({shown}{more})", RigMismatchWarning, stacklevel=3)
+
+
 def run_live(model_path: str | Path, *, object_name: str = "cylinder_65", duration_s: float = 8.0,
              seed: int = 0, device_seed: int | None = None, html: str | Path | None = None,
              plot: str | Path | None = None) -> LiveResult:
@@ -80,11 +114,14 @@ def run_live(model_path: str | Path, *, object_name: str = "cylinder_65", durati
     ``device_seed`` picks the modules' constants (baselines, biases, hard iron); None: the
     modules of the model's training runs (its sidecar's ``extra.device_seeds``), the same
     physical modules. ValueError when the sidecar names none or several and none is given.
+    A :class:`RigMismatchWarning` when the sidecar's ``extra.rigs`` (the training runs' grasp,
+    operator, camera and scene physics) does not hold the rig simulated now.
     """
     model = load_model(model_path)
+    sidecar = sidecar_path(model_path)
+    extra = read_json_mapping(sidecar).get("extra", {})
     if device_seed is None:
-        sidecar = sidecar_path(model_path)
-        seeds = read_json_mapping(sidecar).get("extra", {}).get("device_seeds")
+        seeds = extra.get("device_seeds")
         if not isinstance(seeds, list) or len(seeds) != 1:
             raise ValueError(f"{sidecar}: key 'extra.device_seeds' is {seeds!r}, not one seed: "
                              f"give the modules' device_seed (`--device-seed`)")
@@ -94,6 +131,7 @@ def run_live(model_path: str | Path, *, object_name: str = "cylinder_65", durati
     meshcat = Meshcat() if html is not None else None
     rig = build_rig(config, object_name, rng, meshcat=meshcat, duration_s=duration_s,
                     device_seed=device_seed)
+    _check_rig(sidecar, extra.get("rigs"), current_rig_settings(config, rig.scene.scenario))
     features, policy = add_online_yaw_estimator(
         rig.builder, rig.scene_system.GetOutputPort("marg_samples"),
         rig.scene_system.GetOutputPort("baro_samples"), model=model, sensors=rig.scene.sensors,
