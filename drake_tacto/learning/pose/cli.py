@@ -83,6 +83,10 @@ def _live(args: argparse.Namespace) -> int:
     for path in (args.html, args.plot):
         if path is not None:
             print(f"wrote {path}")
+    if len(result.t_s) == 0:
+        print(f"no estimate: --duration {args.duration} s ends before the first camera frame "
+              f"of the held grasp; use a longer one")
+        return 2
     print(f"online estimate over {len(result.t_s)} frames: MAE {result.mae_rad:.4f} rad "
           f"against the true angle, {result.mae_camera_rad:.4f} rad against the camera's "
           f"noisy labels (as offline scores)")
