@@ -12,7 +12,11 @@ from pydrake.trajectories import PiecewisePolynomial
 from drake_tacto.builder import build_scene
 from drake_tacto.scene import InputProfile
 from drake_tacto.simulate import build_driven_diagram
-from drake_tacto.systems.controllers import PressureGraspController, tendon_excursion_matrix
+from drake_tacto.systems.controllers import (
+    PressureGraspController,
+    connect_grasp_controller,
+    tendon_excursion_matrix,
+)
 
 
 def _grasp_tensions(yaw_rad, duration_s, rises=None, states=None, **controller):
@@ -33,13 +37,13 @@ def _grasp_tensions(yaw_rad, duration_s, rises=None, states=None, **controller):
     grasp = builder.AddSystem(PressureGraspController(
         baro_layout=bank.baro_layout, fingers=[0, 0, 1, 1],
         update_period_s=bank.update_period_s, **controller))
-    builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port(0))
-    if tendon:
-        builder.Connect(inner.GetOutputPort("gripper.state"), grasp.GetInputPort("gripper_state"))
-    builder.Connect(grasp.get_output_port(), inner.GetInputPort("gripper.tension_N"))
+    tensions = connect_grasp_controller(
+        builder, grasp, baro_samples=inner.GetOutputPort("baro_samples"),
+        tension_input=inner.GetInputPort("gripper.tension_N"),
+        gripper_state=inner.GetOutputPort("gripper.state"))
     builder.Connect(builder.AddSystem(TrajectorySource(yaw_rad)).get_output_port(),
                     inner.GetInputPort("operator.yaw_rad"))
-    log = LogVectorOutput(grasp.get_output_port(), builder, 0.01)
+    log = LogVectorOutput(tensions, builder, 0.01)
     q_log = LogVectorOutput(inner.GetOutputPort("gripper.state"), builder, 0.01)
     sim = Simulator(builder.Build())
     sim.AdvanceTo(duration_s)

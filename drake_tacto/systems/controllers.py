@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import (
@@ -29,8 +30,15 @@ from pydrake.multibody.tree import (
     SpatialInertia,
     UnitInertia,
 )
-from pydrake.systems.framework import Context, DiagramBuilder, InputPort, LeafSystem, OutputPort
-from pydrake.systems.primitives import MatrixGain, Multiplexer, Saturation
+from pydrake.systems.framework import (
+    Context,
+    DiagramBuilder,
+    InputPort,
+    InputPortIndex,
+    LeafSystem,
+    OutputPort,
+)
+from pydrake.systems.primitives import Adder, MatrixGain, Multiplexer, PortSwitch, Saturation
 
 from drake_tacto.scene import OperatorConfig, UnderactuatedGripperConfig
 from drake_tacto.systems.blocks import BlockLayout
@@ -183,6 +191,11 @@ def add_operator_command(builder: DiagramBuilder, plant: MultibodyPlant,
     return to_state.get_input_port()
 
 
+#: The inputs of the port switch that ``connect_grasp_controller`` puts before the tendons:
+#: the loop's tension command, and the held tendons' spring-damper law.
+TENDON_FREE, TENDON_HELD = InputPortIndex(1), InputPortIndex(2)
+
+
 class PressureGraspController(LeafSystem):
     """Grasp-force control of the underactuated gripper on module pressure.
 
@@ -194,6 +207,8 @@ class PressureGraspController(LeafSystem):
         - gripper_state (with tendon_stiffness_N_m)
         output_ports:
         - tension_N
+        - spool_tension_N (with tendon_stiffness_N_m)
+        - tendon_mode (with tendon_stiffness_N_m)
 
     From ``close_time_s`` each finger's tendon tension [N] follows an integral law on the
     mean pressure rise [kPa] of that finger's modules over their baselines (the mean reading
@@ -203,9 +218,10 @@ class PressureGraspController(LeafSystem):
     sensor period. With ``hold_from_s`` the loop stops at that time: without
     ``tendon_stiffness_N_m`` each tension stays where the loop left it (an actuator holding
     its torque); with it, the servo holds its spool where it is and the tendon stretches, so
-    that ``T = T_hold - k (s - s_hold) - c ds/dt`` (clipped to [0, limit]) with the tendon
-    excursion ``s = r_p q_p + r_d q_d`` [m] of each finger read from the ``gripper_state``
-    input (the gripper instance's positions and velocities) every time the plant asks.
+    that ``T = T_hold - k (s - s_hold) - c ds/dt`` with the tendon excursion
+    ``s = r_p q_p + r_d q_d`` [m] of each finger (``gripper_state``: the gripper instance's
+    positions and velocities, read at the hold). The law itself runs in C++ primitives:
+    connect the controller with :func:`connect_grasp_controller`.
     """
 
     def __init__(self, *, baro_layout: BlockLayout, fingers: list[int], update_period_s: float,
@@ -257,25 +273,42 @@ class PressureGraspController(LeafSystem):
         self._R = np.asarray(excursion_m_per_rad, dtype=float)
         nq = self._R.shape[1]
         self._q_port = self.DeclareVectorInputPort("gripper_state", 2 * nq)
+        state = {self.discrete_state_ticket(self._state)}
         self.DeclareVectorOutputPort(
-            "tension_N", 2, self._calc_tension,
-            prerequisites_of_calc={self.discrete_state_ticket(self._state),
-                                   self._q_port.ticket()})
+            "tension_N", 2, lambda c, o: o.SetFromVector(c.get_discrete_state(0).value()[:2]),
+            prerequisites_of_calc=state)
+        # Once held: the tension at the spool's hold for zero excursion, T_hold + k s_hold.
+        self.DeclareVectorOutputPort(
+            "spool_tension_N", 2, lambda c, o: o.SetFromVector(
+                c.get_discrete_state(0).value()[:2]
+                + self._k * c.get_discrete_state(0).value()[-3:-1]),
+            prerequisites_of_calc=state)
+        self.DeclareAbstractOutputPort(
+            "tendon_mode", lambda: AbstractValue.Make(TENDON_FREE), self._calc_mode,
+            prerequisites_of_calc=state)
+
+    @property
+    def tendon_stiffness_N_m(self) -> float | None:
+        """The held tendons' stiffness [N/m]; None: the tensions are held."""
+        return self._k
+
+    @property
+    def tendon_damping_Ns_m(self) -> float:
+        """The held tendons' damping [N·s/m]."""
+        return self._c
+
+    @property
+    def excursion_m_per_rad(self) -> np.ndarray:
+        """(2, n_joints) tendon moment arms [m] (see ``tendon_excursion_matrix``)."""
+        return self._R.copy()
+
+    def _calc_mode(self, context: Context, value: AbstractValue) -> None:
+        held = context.get_discrete_state(self._state).value()[-1] > 0.5
+        value.set_value(TENDON_HELD if held else TENDON_FREE)
 
     def _excursion_m(self, context: Context) -> np.ndarray:
         q = self._q_port.Eval(context)[: self._R.shape[1]]
         return self._R @ q
-
-    def _calc_tension(self, context: Context, output: object) -> None:
-        x = context.get_discrete_state(self._state).value()
-        if x[-1] > 0.5:  # held: the tendon is a spring-damper from the spool's hold
-            qv = self._q_port.Eval(context)
-            nq = self._R.shape[1]
-            tension = (x[:2] - self._k * (self._R @ qv[:nq] - x[-3:-1])
-                       - self._c * (self._R @ qv[nq:]))
-            output.SetFromVector(np.clip(tension, 0.0, self._limit))
-        else:
-            output.SetFromVector(x[:2])
 
     def _update(self, context: Context, discrete_state: object) -> None:
         if context.get_time() >= self._hold:
@@ -306,3 +339,38 @@ class PressureGraspController(LeafSystem):
                 step = self._approach if err > 0.8 * self._target else self._gain * err
                 x[finger] = np.clip(x[finger] + step * self._dt, 0.0, self._limit)
         discrete_state.get_mutable_vector(self._state).SetFromVector(x)
+
+
+def connect_grasp_controller(builder: DiagramBuilder, grasp: PressureGraspController, *,
+                             baro_samples: OutputPort, tension_input: InputPort,
+                             gripper_state: OutputPort | None = None) -> OutputPort:
+    """Wire ``grasp`` from the scene's barometer blocks to its tendon input; returns the port
+    that drives the tendons [N].
+
+    With a tendon stiffness the held tendons' law ``T_hold - k (s - s_hold) - c ds/dt``
+    runs in C++ primitives (a gain on the gripper's state, an adder and a port switch that
+    the controller flips at the hold), so that the plant's steps call no Python.
+    """
+    builder.Connect(baro_samples, grasp.get_input_port(0))
+    if grasp.tendon_stiffness_N_m is None:
+        out = grasp.GetOutputPort("tension_N")
+    else:
+        if gripper_state is None:
+            raise ValueError("a grasp controller with a tendon stiffness needs gripper_state")
+        builder.Connect(gripper_state, grasp.GetInputPort("gripper_state"))
+        R, name = grasp.excursion_m_per_rad, grasp.get_name()
+        spring = builder.AddNamedSystem(f"{name}.tendon_spring", MatrixGain(
+            -np.hstack([grasp.tendon_stiffness_N_m * R, grasp.tendon_damping_Ns_m * R])))
+        builder.Connect(gripper_state, spring.get_input_port())
+        total = builder.AddNamedSystem(f"{name}.tendon_sum", Adder(2, 2))
+        builder.Connect(grasp.GetOutputPort("spool_tension_N"), total.get_input_port(0))
+        builder.Connect(spring.get_output_port(), total.get_input_port(1))
+        switch = builder.AddNamedSystem(f"{name}.tendon_switch", PortSwitch(2))
+        free, held = switch.DeclareInputPort("free"), switch.DeclareInputPort("held")
+        assert (free.get_index(), held.get_index()) == (TENDON_FREE, TENDON_HELD)
+        builder.Connect(grasp.GetOutputPort("tension_N"), free)
+        builder.Connect(total.get_output_port(), held)
+        builder.Connect(grasp.GetOutputPort("tendon_mode"), switch.get_port_selector_input_port())
+        out = switch.get_output_port()
+    builder.Connect(out, tension_input)
+    return out

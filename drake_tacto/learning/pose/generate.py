@@ -42,7 +42,11 @@ from drake_tacto.io import set_aside
 from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, rig_settings, write_run
 from drake_tacto.scene import OperatorConfig as HandConfig
 from drake_tacto.scene import Scenario, load_scenario
-from drake_tacto.systems.controllers import PressureGraspController, tendon_excursion_matrix
+from drake_tacto.systems.controllers import (
+    PressureGraspController,
+    connect_grasp_controller,
+    tendon_excursion_matrix,
+)
 from drake_tacto.systems.logger import SampleLogger
 
 OBJECTS: dict[str, float] = {"cylinder_57": 0.057, "cylinder_65": 0.065, "cylinder_80": 0.080}
@@ -274,11 +278,9 @@ def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator
         excursion_m_per_rad=tendon_excursion_matrix(
             scene.plant, scene.plant.GetModelInstanceByName(scenario.underactuated_gripper.model),
             scenario.underactuated_gripper)))
-    builder.Connect(inner.GetOutputPort("baro_samples"), grasp.get_input_port(0))
-    if held_tendon:
-        builder.Connect(inner.GetOutputPort("gripper.state"),
-                        grasp.GetInputPort("gripper_state"))
-    builder.Connect(grasp.get_output_port(), inner.GetInputPort("gripper.tension_N"))
+    connect_grasp_controller(builder, grasp, baro_samples=inner.GetOutputPort("baro_samples"),
+                             tension_input=inner.GetInputPort("gripper.tension_N"),
+                             gripper_state=inner.GetOutputPort("gripper.state"))
     logger = SampleLogger.AddToBuilder(builder, inner.GetOutputPort("marg_samples"),
                                        inner.GetOutputPort("baro_samples"), sensors=bank)
     pose_log = LogVectorOutput(inner.GetOutputPort("object.state"), builder, 0.002)
