@@ -264,19 +264,15 @@ class PressureGraspController(LeafSystem):
         extra = 3 if self._k is not None else 0
         self._state = self.DeclareDiscreteState(np.zeros(2 + 2 * n + extra))
         self.DeclarePeriodicDiscreteUpdateEvent(update_period_s, 0.0, self._update)
-        if self._k is None:
-            self.DeclareVectorOutputPort(
-                "tension_N", 2,
-                lambda c, o: o.SetFromVector(c.get_discrete_state(0).value()[:2]),
-                prerequisites_of_calc={self.discrete_state_ticket(self._state)})
-            return
-        self._R = np.asarray(excursion_m_per_rad, dtype=float)
-        nq = self._R.shape[1]
-        self._q_port = self.DeclareVectorInputPort("gripper_state", 2 * nq)
         state = {self.discrete_state_ticket(self._state)}
         self.DeclareVectorOutputPort(
             "tension_N", 2, lambda c, o: o.SetFromVector(c.get_discrete_state(0).value()[:2]),
             prerequisites_of_calc=state)
+        self._R = np.zeros((2, 0))
+        if self._k is None:
+            return
+        self._R = np.asarray(excursion_m_per_rad, dtype=float)
+        self._q_port = self.DeclareVectorInputPort("gripper_state", 2 * self._R.shape[1])
         # Once held: the tension at the spool's hold for zero excursion, T_hold + k s_hold.
         self.DeclareVectorOutputPort(
             "spool_tension_N", 2, lambda c, o: o.SetFromVector(
@@ -299,7 +295,8 @@ class PressureGraspController(LeafSystem):
 
     @property
     def excursion_m_per_rad(self) -> np.ndarray:
-        """(2, n_joints) tendon moment arms [m] (see ``tendon_excursion_matrix``)."""
+        """(2, n_joints) tendon moment arms [m] (see ``tendon_excursion_matrix``); (2, 0)
+        without a tendon stiffness."""
         return self._R.copy()
 
     def _calc_mode(self, context: Context, value: AbstractValue) -> None:
