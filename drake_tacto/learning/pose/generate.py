@@ -107,9 +107,9 @@ class GraspConfig:
     hold_after_settle: bool = True
     """Stop the pressure loop when the operator starts (``settle_s``) and hold each tendon
     where the stable grasp left it (see ``tendon_stiffness_N_m``), so that the turns show in
-    the pressures instead of in the loop's corrections; ``False``: the loop keeps regulating the pressure
-    during the turns, and the pressures then depend on how long the loop has been correcting
-    (9-run probe, session 16, earlier contact model: compact GRU R² 0.78 regulated, 0.85
+    the pressures instead of in the loop's corrections; ``False``: the loop keeps regulating
+    the pressure during the turns, and the pressures then depend on how long the loop has
+    been correcting (9-run probe, session 16, earlier contact model: compact GRU R² 0.78 regulated, 0.85
     held; tuned ridge 0.76 and 0.78). The thesis' fuzzy controller reacted to slip
     (micro-vibration), which a stable grasp does not show."""
     tendon_stiffness_N_m: float | None = 50000.0
