@@ -10,6 +10,8 @@ from pydrake.trajectories import PiecewisePolynomial
 from drake_tacto.learning.pose.align import align_run
 from drake_tacto.learning.pose.dataset import read_run, write_run
 from drake_tacto.learning.pose.generate import (
+    OBJECTS,
+    PALM_X_M,
     GenerateConfig,
     build_rig,
     operator_profile,
@@ -116,7 +118,8 @@ def test_held_object_keeps_its_height_and_shifts_with_the_hand():
 
 def _distal_after_a_turn_and_back(tendon_stiffness_N_m):
     """Distal joint angles [rad] (left, right) of the gripper holding the 57 mm cylinder after
-    the operator turned it 0.45 rad one way and back to rest."""
+    the operator turned it 0.45 rad one way and back to rest, and how far [m] the cylinder
+    came into the palm's box at most (negative: it stayed in front of the palm)."""
     config = GenerateConfig()
     config.grasp = replace(config.grasp, tendon_stiffness_N_m=tendon_stiffness_N_m)
     turn = PiecewisePolynomial.FirstOrderHold([0, 1.5, 2.5, 3.5, 4.0], [[0, 0, 0.45, 0, 0]])
@@ -127,18 +130,26 @@ def _distal_after_a_turn_and_back(tendon_stiffness_N_m):
     plant = rig.scene.plant
     q = plant.GetPositions(plant.GetMyContextFromRoot(simulator.get_context()),
                            plant.GetModelInstanceByName("gripper"))
-    return q[1], q[3]
+    _, _, p_WO = rig.object_track(simulator.get_context())
+    depth_m = PALM_X_M - (p_WO[0] - OBJECTS["cylinder_57"] / 2)
+    return q[1], q[3], float(depth_m.max())
 
 
 def test_held_tendons_give_the_fingers_one_shape_for_one_object_position():
     # The fingers are mirror images, so the left distal after a turn to one side and back
     # is the right distal after the same turn to the other side: their difference is how
-    # much the fingers' shape remembers of the path (the object is back where it started).
-    left, right = _distal_after_a_turn_and_back(50000.0)
-    assert abs(left - right) < 0.1, (left, right)
+    # much the fingers' shape remembers of the path (the hand is back at rest; the object,
+    # which lags it, 1.3 mm off the middle). Measured: 0.059 rad held in length, 0.126 held
+    # in tension (without the palm's collision geometry 0.066 and 0.21).
+    left, right, depth_m = _distal_after_a_turn_and_back(50000.0)
+    assert abs(left - right) < 0.08, (left, right)
+    # The wrap pulls the turned cylinder toward the palm (without the palm's collision
+    # geometry it went 1.0-1.1 mm into the palm's box); the palm stops it within its
+    # compliant contact's penetration.
+    assert depth_m < 2e-4, depth_m
     # Held at constant tension the fingers keep whatever wrap the turn left them.
-    left, right = _distal_after_a_turn_and_back(None)
-    assert abs(left - right) > 0.15, (left, right)
+    left, right, _ = _distal_after_a_turn_and_back(None)
+    assert abs(left - right) > 0.1, (left, right)
 
 
 def test_a_new_dataset_sets_the_earlier_runs_aside(tmp_path):
@@ -168,6 +179,30 @@ def test_a_models_provenance_names_the_modules_of_its_runs(record):
     assert rig["grasp"]["tendon_stiffness_N_m"] == 50000.0
     assert rig["scene"]["skin"]["hunt_crossley_dissipation_s_per_m"] == 300.0
     assert _provenance(Path("d"), [aligned, aligned])["rigs"] == [rig]
+    # The gripper and module model files are part of the rig, the object's is not.
+    assert sorted(rig["scene"]["models"]) == ["package://drake_tacto/sdf/tactile_module.sdf",
+                                              "package://drake_tacto/sdf/underactuated_gripper.sdf"]
+
+
+def test_a_changed_gripper_model_is_another_rig(tmp_path, monkeypatch):
+    import shutil
+
+    from drake_tacto import MODELS_DIR
+    from drake_tacto.learning.pose import generate
+    from drake_tacto.learning.pose.generate import _object_scenario, scene_physics
+
+    scenario = _object_scenario(GenerateConfig(), "cylinder_65")
+    before = scene_physics(scenario)["models"]
+    shutil.copytree(MODELS_DIR, tmp_path / "models")
+    monkeypatch.setattr(generate, "MODELS_DIR", tmp_path / "models")
+    assert scene_physics(scenario)["models"] == before
+    gripper = tmp_path / "models" / "sdf" / "underactuated_gripper.sdf"
+    gripper.write_text(gripper.read_text().replace("mu_static>0.3<", "mu_static>0.5<"))
+    after = scene_physics(scenario)["models"]
+    url = "package://drake_tacto/sdf/underactuated_gripper.sdf"
+    assert after[url] != before[url]
+    assert {k: v for k, v in after.items() if k != url} == {
+        k: v for k, v in before.items() if k != url}
 
 
 def test_a_small_simulated_dataset_trains_and_no_channel_is_the_label(

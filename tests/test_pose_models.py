@@ -229,3 +229,20 @@ def test_a_fit_depends_on_its_seed_only(windows):
     np.testing.assert_array_equal(first.predict(x), again.predict(x))
     other, _ = fit_model(spec, windows, config=config, device="cpu", seed=8)
     assert not np.array_equal(first.predict(x), other.predict(x))
+
+
+def test_input_noise_is_seeded_and_changes_the_fit(windows):
+    """Noise on the training inputs comes from the fit's seed: the same seed gives the same
+    model, and the noisy fit differs from the clean one."""
+    spec = _spec("gru", windows)
+    x = windows.gather()
+
+    def fit(noise):
+        config = TrainConfig(epochs=2, batch_size=32, input_noise_std=noise)
+        return fit_model(spec, windows, config=config, device="cpu", seed=3)[0].predict(x)
+
+    noisy = fit(0.5)
+    np.testing.assert_array_equal(noisy, fit(0.5))
+    assert not np.allclose(noisy, fit(0.0))
+    with pytest.raises(ValueError, match="input_noise_std"):
+        TrainConfig(input_noise_std=-0.1)

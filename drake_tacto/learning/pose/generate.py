@@ -23,6 +23,7 @@ four modules (baselines, biases, hard iron: ``device_seed``) and an operator wit
 consistent grip habit.
 """
 
+import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, field, replace
@@ -36,7 +37,7 @@ from pydrake.systems.primitives import LogVectorOutput, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 from tqdm import tqdm
 
-from drake_tacto import DIAGRAMS_DIR
+from drake_tacto import DIAGRAMS_DIR, MODELS_DIR
 from drake_tacto.builder import build_scene
 from drake_tacto.io import set_aside
 from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, rig_settings, write_run
@@ -287,12 +288,27 @@ def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator
     return Rig(builder, inner, scene, logger, pose_log, sensor_seed, duration)
 
 
+def model_digests(scenario: Scenario) -> dict[str, str]:
+    """A short SHA-256 of each model file that the scene's directives add, but the object's,
+    by its ``package://drake_tacto/`` URL: a changed gripper or module model changes it."""
+    prefix = "package://drake_tacto/"
+    digests = {}
+    for d in scenario.directives:
+        if (d.add_model and d.add_model.file.startswith(prefix)
+                and d.add_model.name != scenario.object_model):
+            path = MODELS_DIR / d.add_model.file[len(prefix):]
+            digests[d.add_model.file] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    return dict(sorted(digests.items()))
+
+
 def scene_physics(scenario: Scenario) -> dict[str, Any]:
     """The scene file's physics that a run depends on (which GenerateConfig names but does
-    not hold): plant step [s], contact approximation, skin settings."""
+    not hold): plant step [s], contact approximation, skin settings, and the digests of its
+    model files (:func:`model_digests`)."""
     return {"time_step_s": scenario.time_step_s,
             "discrete_contact_approximation": scenario.discrete_contact_approximation,
-            "skin": json.loads(json.dumps(asdict(scenario.tactile.skin)))}
+            "skin": json.loads(json.dumps(asdict(scenario.tactile.skin))),
+            "models": model_digests(scenario)}
 
 
 def current_rig_settings(config: GenerateConfig, scenario: Scenario) -> dict[str, Any]:

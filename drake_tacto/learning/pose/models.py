@@ -30,6 +30,7 @@ import copy
 import dataclasses
 import itertools
 import json
+import math
 import os
 import time
 import timeit
@@ -286,12 +287,20 @@ class TrainConfig:
         batch_size: windows per Adam step (thesis 128).
         learning_rate: Adam learning rate (thesis 0.00025).
         weight_decay: Adam's L2 penalty on the weights (thesis none: 0).
+        input_noise_std: std of Gaussian noise added to the standardised training inputs
+            of every batch, in units of each channel's standard deviation (0: none, the
+            thesis'); drawn from the fit's seed.
     """
 
     epochs: int = 400
     batch_size: int = 128
     learning_rate: float = 2.5e-4
     weight_decay: float = 0.0
+    input_noise_std: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.input_noise_std < 0 or not math.isfinite(self.input_noise_std):
+            raise ValueError(f"input_noise_std must be >= 0, got {self.input_noise_std}")
 
 
 @dataclass
@@ -396,6 +405,7 @@ def _train_epoch(
     optimizer: torch.optim.Optimizer,
     batch_size: int,
     generator: torch.Generator,
+    input_noise_std: float = 0.0,
 ) -> float:
     """One shuffled pass with the L1 loss; returns the mean batch MAE [rad]."""
     net.train()
@@ -404,7 +414,11 @@ def _train_epoch(
     total = torch.zeros((), device=data.samples.device)
     for first in range(0, len(order), batch_size):
         idx = order[first : first + batch_size]
-        loss = loss_fn(net(data.x(idx)), data.y[idx])
+        x = data.x(idx)
+        if input_noise_std:
+            noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+            x = x + input_noise_std * noise.to(x.device)
+        loss = loss_fn(net(x), data.y[idx])
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -453,7 +467,9 @@ def _fit_recurrent(
     best_state = None
     epochs = tqdm(range(config.epochs), desc="epochs", leave=False, disable=not progress)
     for epoch in epochs:
-        history.train_loss.append(_train_epoch(net, tr, optimizer, config.batch_size, generator))
+        history.train_loss.append(_train_epoch(
+            net, tr, optimizer, config.batch_size, generator, config.input_noise_std
+        ))
         if va is None:
             history.best_epoch = epoch
             continue
