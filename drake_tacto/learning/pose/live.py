@@ -190,7 +190,7 @@ def _plot(result: LiveResult, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.plot(result.t_s, np.degrees(result.truth_rad), "g-", label="camera (truth)")
+    ax.plot(result.t_s, np.degrees(result.truth_rad), "g-", label="true angle (noise-free camera)")
     ax.plot(result.t_s, np.degrees(result.estimate_rad), "r-", label="online estimate")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("yaw [deg]")
