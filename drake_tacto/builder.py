@@ -41,7 +41,7 @@ from pydrake.geometry import (
     SceneGraph,
 )
 from pydrake.multibody.math import SpatialVelocity
-from pydrake.multibody.parsing import ModelDirectives, Parser, ProcessModelDirectives
+from pydrake.multibody.parsing import ModelDirectives, PackageMap, Parser, ProcessModelDirectives
 from pydrake.multibody.plant import (
     AddMultibodyPlant,
     MultibodyPlant,
@@ -117,6 +117,13 @@ class Scene:
                 [d.get_output_port(i).get_name() for i in range(d.num_output_ports())])
 
 
+def package_map() -> PackageMap:
+    """Drake's default packages plus ``drake_tacto`` (this repository's models/)."""
+    packages = PackageMap()
+    packages.Add("drake_tacto", str(MODELS_DIR))
+    return packages
+
+
 def _model_instance(plant: MultibodyPlant, name: str, key: str, source: str) -> ModelInstanceIndex:
     if not plant.HasModelInstanceNamed(name):
         raise SceneError(f"{source}: key '{key}': no model instance named {name!r}")
@@ -140,7 +147,7 @@ def build_scene(scenario: Scenario, *, meshcat: Meshcat | None = None, seed: int
         discrete_contact_approximation=scenario.discrete_contact_approximation,
         sap_near_rigid_threshold=scenario.sap_near_rigid_threshold), builder)
     parser = Parser(plant)
-    parser.package_map().Add("drake_tacto", str(MODELS_DIR))
+    parser.package_map().AddMap(package_map())
     try:
         ProcessModelDirectives(ModelDirectives(directives=scenario.directives), plant, parser)
     except Exception as err:  # Drake raises RuntimeError/SystemExit-free errors here

@@ -187,14 +187,13 @@ def test_a_models_provenance_names_the_modules_of_its_runs(record):
 def test_a_changed_gripper_model_is_another_rig(tmp_path, monkeypatch):
     import shutil
 
-    from drake_tacto import MODELS_DIR
-    from drake_tacto.learning.pose import generate
+    from drake_tacto import MODELS_DIR, builder
     from drake_tacto.learning.pose.generate import _object_scenario, scene_physics
 
     scenario = _object_scenario(GenerateConfig(), "cylinder_65")
     before = scene_physics(scenario)["models"]
     shutil.copytree(MODELS_DIR, tmp_path / "models")
-    monkeypatch.setattr(generate, "MODELS_DIR", tmp_path / "models")
+    monkeypatch.setattr(builder, "MODELS_DIR", tmp_path / "models")
     assert scene_physics(scenario)["models"] == before
     gripper = tmp_path / "models" / "sdf" / "underactuated_gripper.sdf"
     gripper.write_text(gripper.read_text().replace("mu_static>0.3<", "mu_static>0.5<"))

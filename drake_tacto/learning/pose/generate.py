@@ -37,8 +37,8 @@ from pydrake.systems.primitives import LogVectorOutput, TrajectorySource
 from pydrake.trajectories import PiecewisePolynomial
 from tqdm import tqdm
 
-from drake_tacto import DIAGRAMS_DIR, MODELS_DIR
-from drake_tacto.builder import build_scene
+from drake_tacto import DIAGRAMS_DIR
+from drake_tacto.builder import build_scene, package_map
 from drake_tacto.io import set_aside
 from drake_tacto.learning.pose.dataset import ModuleStreams, RunRecord, rig_settings, write_run
 from drake_tacto.scene import OperatorConfig as HandConfig
@@ -290,15 +290,11 @@ def build_rig(config: GenerateConfig, object_name: str, rng: np.random.Generator
 
 def model_digests(scenario: Scenario) -> dict[str, str]:
     """A short SHA-256 of each model file that the scene's directives add, but the object's,
-    by its ``package://drake_tacto/`` URL: a changed gripper or module model changes it."""
-    prefix = "package://drake_tacto/"
-    digests = {}
-    for d in scenario.directives:
-        if (d.add_model and d.add_model.file.startswith(prefix)
-                and d.add_model.name != scenario.object_model):
-            path = MODELS_DIR / d.add_model.file[len(prefix):]
-            digests[d.add_model.file] = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-    return dict(sorted(digests.items()))
+    by its URL: a changed gripper or module model changes it."""
+    packages = package_map()
+    return {url: hashlib.sha256(Path(packages.ResolveUrl(url)).read_bytes()).hexdigest()[:16]
+            for url in sorted({d.add_model.file for d in scenario.directives
+                               if d.add_model and d.add_model.name != scenario.object_model})}
 
 
 def scene_physics(scenario: Scenario) -> dict[str, Any]:
