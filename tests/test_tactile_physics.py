@@ -206,6 +206,43 @@ def test_gripper_holds_the_cylinder_without_rattling():
         assert baro[:, 2].mean() - s.tactile.barometer.baseline_kPa > 0.5, "every module loaded"
 
 
+@pytest.mark.parametrize("phalanx, x_m, back", [
+    ("left_proximal", 0.045, 1.0), ("left_distal", 0.040, 1.0),
+    ("right_proximal", 0.045, -1.0), ("right_distal", 0.040, -1.0)])
+def test_a_phalanx_pushes_back_an_object_that_reaches_it(phalanx, x_m, back):
+    """An object that reaches a phalanx where no skin covers it (here 1 mm into its back)
+    meets the printed part (a contact pushing it out), not empty space."""
+    s = scenario("gripper_cylinder", noise_free=True)
+    scene = build_scene(s, seed=0)
+    plant = scene.plant
+    simulator = Simulator(scene.diagram)
+    root = simulator.get_mutable_context()
+    scene.diagram.GetInputPort("gripper.tension_N").FixValue(root, np.zeros(2))
+    scene.diagram.GetInputPort("operator.yaw_rad").FixValue(root, np.zeros(1))
+    context = plant.GetMyMutableContextFromRoot(root)
+    body = plant.GetBodyByName(phalanx, plant.GetModelInstanceByName("gripper"))
+    X_WP = plant.EvalBodyPoseInWorld(context, body)
+    radius_m, half_thickness_m = 0.0325, 0.004
+    p_PO = np.array([x_m, back * (half_thickness_m + radius_m - 0.001), 0.0])
+    obj = plant.GetBodyByName("body", plant.GetModelInstanceByName(s.object_model))
+    plant.SetFreeBodyPose(context, obj, RigidTransform(X_WP.translation() + X_WP.rotation() @ p_PO))
+    phalanx_ids = set(plant.GetCollisionGeometriesForBody(body))
+    object_ids = set(plant.GetCollisionGeometriesForBody(obj))
+    simulator.AdvanceTo(s.time_step_s)  # the plant's contact results are those of its step
+    results = plant.get_contact_results_output_port().Eval(context)
+    pushes = []
+    for k in range(results.num_hydroelastic_contacts()):
+        info = results.hydroelastic_contact_info(k)
+        surface = info.contact_surface()
+        ids = {surface.id_M(), surface.id_N()}
+        assert ids & object_ids and ids & phalanx_ids, "the object touches the phalanx alone"
+        f_W = info.F_Ac_W().translational()  # on the body of geometry M
+        pushes.append(f_W if surface.id_M() in object_ids else -f_W)
+    assert len(pushes) == 1
+    outward_W = X_WP.rotation() @ np.array([0.0, back, 0.0])
+    assert pushes[0] @ outward_W > 1.0, "the phalanx pushes the object out [N]"
+
+
 def _angle_deg(R_a: RotationMatrix, R_b: RotationMatrix) -> float:
     return np.degrees(R_a.inverse().multiply(R_b).ToAngleAxis().angle())
 

@@ -199,7 +199,7 @@ def camera_labels(rng: np.random.Generator, config: CameraConfig, t_frames: np.n
 
 
 #: x of the palm face of underactuated_gripper.sdf in its base frame [m] (the proximal joints'
-#: line; the palm has no collision geometry).
+#: line, where the palm's collision box ends).
 PALM_X_M = -0.045
 
 
