@@ -242,6 +242,7 @@ def test_window_sweep_outputs(dataset, tmp_path):
     for name in [
         "config.json", "alignment.csv", "cv_results.csv", "loss_history.csv",
         "window_sweep.md", "window_sweep.csv", "model_comparison.md", "model_comparison.csv",
+        "error_by_object.md", "error_by_object.csv",
         "metrics_vs_window.png", "loss_curves.png", "predictions_w10.png",
         "models/lstm_w10.safetensors", "models/ridge_w10.json",
     ]:  # fmt: skip
@@ -279,6 +280,25 @@ def test_window_sweep_outputs(dataset, tmp_path):
     gru = next(r for r in result.comparison_rows if r["model"] == "gru")
     assert gru["n_params"] > 0 and gru["flops"] > 0 and gru["latency_ms"] > 0
     assert load_model(tmp_path / "models" / "gru_w10.safetensors").spec.recurrent == (4,)
+    # The error by object: each fit's scikit-learn MAE on its validation windows of that
+    # object (from the runs' metadata), averaged over the fits.
+    with (tmp_path / "error_by_object.csv").open() as f:
+        by_object = {(r["model"], r["object"]): r for r in csv.DictReader(f)}
+    assert {o for _, o in by_object} == {"cyl57", "cyl80"}
+    assert {m for m, _ in by_object} == {r["model"] for r in result.comparison_rows}
+    objects = np.array([r.name.split("_")[1] for r in load_runs(dataset, TINY)])
+    for (model, obj), row in by_object.items():
+        maes, biases = [], []
+        for fit in (f for f in result.fits if f.kind == model and f.window == 10):
+            m = objects[windows.run_id[fit.val_index]] == obj
+            if m.any():
+                maes.append(mean_absolute_error(windows.y[fit.val_index][m], fit.y_pred[m]))
+                biases.append(np.mean(fit.y_pred[m] - windows.y[fit.val_index][m]))
+        assert int(row["n_fits"]) == len(maes) > 0
+        assert float(row["mae_mean"]) == pytest.approx(np.mean(maes), rel=1e-9)
+        assert float(row["mae_std"]) == pytest.approx(np.std(maes), rel=1e-9, abs=1e-12)
+        assert float(row["bias_mean"]) == pytest.approx(np.mean(biases), rel=1e-9, abs=1e-12)
+    assert "| Model | cyl57 | cyl80 |" in (tmp_path / "error_by_object.md").read_text()
 
 
 def test_train_then_evaluate(dataset, tmp_path):

@@ -649,7 +649,8 @@ def _write_summaries(
 
 _SWEEP_FILES = ("config.json", "alignment.csv", "cv_results.csv", "loss_history.csv",
                 "window_sweep.md", "window_sweep.csv", "model_comparison.md",
-                "model_comparison.csv", "metrics_vs_window.png", "loss_curves.png", "models")
+                "model_comparison.csv", "error_by_object.md", "error_by_object.csv",
+                "metrics_vs_window.png", "loss_curves.png", "models")
 
 
 def sweep_outputs(out_dir: str | os.PathLike[str]) -> tuple[str, ...]:
@@ -723,6 +724,13 @@ def run_window_sweep(
         out_dir, fits, architectures, details, config
     )
     files += tables
+    compared = [f for f in fits
+                if f.window == config.compare_window and f.kind in config.compared_names]
+    if compared:
+        by_object = report.summarize_by_object(
+            compared, windows_for(runs, config.compare_window, config), report.run_objects(runs))
+        files += report.write_object_tables(
+            out_dir / "error_by_object", by_object, config.compare_window)
     return SweepResult(out_dir, fits, window_rows, comparison_rows, files)
 
 

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.figure import Figure
+from sklearn.metrics import mean_absolute_error
 
 from drake_tacto.io import atomic_write, write_atomically
 from drake_tacto.learning.pose.align import AlignedRun
@@ -69,6 +70,61 @@ def summarize(fits: Iterable[FitResult]) -> list[dict[str, Any]]:
         row["best_epoch_mean"] = float(np.mean([f.history.best_epoch for f in group]))
         rows.append(row)
     return rows
+
+
+def run_objects(runs: Sequence[AlignedRun]) -> list[str]:
+    """Each run's object name from its metadata (``object.name``), else the run's name."""
+    return [str((run.meta.get("object") or {}).get("name") or run.name) for run in runs]
+
+
+def summarize_by_object(
+    fits: Iterable[FitResult], windows: WindowSet, objects: Sequence[str]
+) -> list[dict[str, Any]]:
+    """Validation error per (model, object): each fit's MAE [rad] and mean error (bias,
+    prediction − label) over its validation windows of that object, then their mean and
+    population std over the fits. ``objects`` names the object of each run of ``windows``."""
+    if len(objects) != len(windows.run_names):
+        raise ValueError(f"{len(objects)} object names for {len(windows.run_names)} runs")
+    run_object = np.asarray(objects, dtype=object)
+    groups: dict[tuple[str, str], list[tuple[float, float]]] = defaultdict(list)
+    for fit in fits:
+        if fit.window != windows.window:
+            raise ValueError(f"a window-{fit.window} fit against window-{windows.window} windows")
+        y, obj = windows.y[fit.val_index], run_object[windows.run_id[fit.val_index]]
+        for name in dict.fromkeys(obj):
+            m = obj == name
+            groups[fit.kind, name].append(
+                (float(mean_absolute_error(y[m], fit.y_pred[m])), float(np.mean(fit.y_pred[m] - y[m])))
+            )
+    order = list(dict.fromkeys(objects))
+    rows = []
+    for (kind, name), values in sorted(
+        groups.items(), key=lambda kv: (list(MODEL_NAMES).index(kv[0][0]), order.index(kv[0][1]))
+    ):
+        mae, bias = np.array(values).T
+        rows.append({"model": kind, "object": name, "n_fits": len(values),
+                     "mae_mean": float(mae.mean()), "mae_std": float(mae.std()),
+                     "bias_mean": float(bias.mean()), "bias_std": float(bias.std())})
+    return rows
+
+
+def write_object_tables(stem: Path, rows: Sequence[dict[str, Any]], window: int) -> list[Path]:
+    """``stem.md`` (a model per row, an object per column) and ``stem.csv``."""
+    objects = list(dict.fromkeys(r["object"] for r in rows))
+    cells = {(r["model"], r["object"]): r for r in rows}
+    body = []
+    for kind in dict.fromkeys(r["model"] for r in rows):
+        body.append([MODEL_NAMES[kind]] + [
+            f"{c['mae_mean']:.4f} ± {c['mae_std']:.4f} ({c['bias_mean']:+.4f})"
+            if (c := cells.get((kind, o))) else "" for o in objects])
+    md = stem.with_suffix(".md")
+    write_atomically(
+        md,
+        f"# Validation error by object, window {window}\n\nMAE [rad], mean ± std over the "
+        "fits whose validation block holds the object; in brackets the mean error "
+        "(prediction − label, rad).\n\n" + _markdown_table(["Model", *objects], body) + "\n"
+    )
+    return [md, _write_csv(stem.with_suffix(".csv"), rows)]
 
 
 def _cell(row: dict[str, Any], metric: str) -> str:
