@@ -622,15 +622,17 @@ def _write_summaries(
     architectures: dict[str, str],
     details: dict[str, dict[str, Any]],
     config: EvalConfig,
+    runs: Sequence[AlignedRun],
 ) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[Path]]:
-    """Window table, comparison table (with each compared kind's cost ``details``),
-    per-fit CSVs and the sweep plots."""
+    """Window table, comparison table (with each compared kind's cost ``details``), the
+    compared models' error by object (of ``runs``), per-fit CSVs and the sweep plots."""
     window_rows = report.summarize(
         f for f in fits if f.kind in config.sweep_models and f.window in config.windows
     )
-    comparison_rows = report.summarize(
+    compared = [
         f for f in fits if f.window == config.compare_window and f.kind in config.compared_names
-    )
+    ]
+    comparison_rows = report.summarize(compared)
     for row in comparison_rows:
         row |= {"architecture": architectures[row["model"]], **details[row["model"]]}
     sweep_fits = [f for f in fits if config.sweep_models and f.kind == config.sweep_models[0]]
@@ -644,6 +646,11 @@ def _write_summaries(
         report.plot_metrics_vs_window(out_dir / "metrics_vs_window.png", window_rows),
         report.plot_loss_curves(out_dir / "loss_curves.png", sweep_fits or fits),
     ]
+    if compared:
+        windows = windows_for(runs, config.compare_window, config)
+        by_object = report.summarize_by_object(compared, windows, report.run_objects(runs))
+        files += report.write_object_tables(
+            out_dir / "error_by_object", by_object, config.compare_window)
     return window_rows, comparison_rows, files
 
 
@@ -721,16 +728,9 @@ def run_window_sweep(
     order = {(w, k): i for i, (w, k) in enumerate(_sweep_plan(config))}
     fits.sort(key=lambda f: (order[f.window, f.kind], f.fold, f.iteration))
     window_rows, comparison_rows, tables = _write_summaries(
-        out_dir, fits, architectures, details, config
+        out_dir, fits, architectures, details, config, runs
     )
     files += tables
-    compared = [f for f in fits
-                if f.window == config.compare_window and f.kind in config.compared_names]
-    if compared:
-        by_object = report.summarize_by_object(
-            compared, windows_for(runs, config.compare_window, config), report.run_objects(runs))
-        files += report.write_object_tables(
-            out_dir / "error_by_object", by_object, config.compare_window)
     return SweepResult(out_dir, fits, window_rows, comparison_rows, files)
 
 
