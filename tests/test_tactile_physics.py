@@ -225,7 +225,7 @@ def test_a_phalanx_pushes_back_an_object_that_reaches_it(phalanx, x_m, back):
     radius_m, half_thickness_m = 0.0325, 0.004
     p_PO = np.array([x_m, back * (half_thickness_m + radius_m - 0.001), 0.0])
     obj = plant.GetBodyByName("body", plant.GetModelInstanceByName(s.object_model))
-    plant.SetFreeBodyPose(context, obj, RigidTransform(X_WP.translation() + X_WP.rotation() @ p_PO))
+    plant.SetFreeBodyPose(context, obj, RigidTransform(X_WP @ p_PO))
     phalanx_ids = set(plant.GetCollisionGeometriesForBody(body))
     object_ids = set(plant.GetCollisionGeometriesForBody(obj))
     simulator.AdvanceTo(s.time_step_s)  # the plant's contact results are those of its step
