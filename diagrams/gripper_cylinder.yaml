@@ -31,9 +31,14 @@ underactuated_gripper:
   model: gripper
   tension_limit_N: 40.0
 # The operator's hand: a firm grip in yaw, and an arm that holds the object where it is
-# (human arm endpoint stiffness is of the order of 10^3 N/m). At 200 N/m the cylinder sank
-# up to 3 cm through the grasp as its turns slipped, which a person watching it would not let
-# happen, and the fingers' pressures then told its height rather than its yaw.
+# (human arm endpoint stiffness is of the order of 10^3 N/m relaxed and several 10^3 N/m
+# when a person stiffens the arm to steady what they hold). At 200 N/m the cylinder sank up
+# to 3 cm through the grasp as its turns slipped, which a person watching it would not let
+# happen, and the fingers' pressures then told its height rather than its yaw. At 1000 N/m
+# the wrapped fingers held the 57 mm cylinder back from where the hand took it, by an amount
+# that depended on the turns before: a cubic in its true position explained only 70% of its
+# yaw's variance (a quadratic in the finger joints 87%); at 3000 N/m, a person steadying
+# the object, 85% and 94% (same run, seed 0's run 003).
 # The skins' compliance as implicit springs, and a lossy skin contact (Hunt-Crossley 300 s/m
 # against the model file's 5): with the explicit bushing and 5 s/m the four-contact wrap of
 # the rigid cylinder rocked two skins at 250-430 Hz while held still (accelerometer std up
@@ -45,7 +50,7 @@ operator:
   body: body
   torsion_stiffness_Nm_rad: 4.0
   torsion_damping_Nms_rad: 0.005
-  force_stiffness_N_m: 1000.0
+  force_stiffness_N_m: 3000.0
   force_damping_Ns_m: 10.0
 duration_s: 3.0
 profiles:

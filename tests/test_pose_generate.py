@@ -138,18 +138,18 @@ def _distal_after_a_turn_and_back(tendon_stiffness_N_m):
 def test_held_tendons_give_the_fingers_one_shape_for_one_object_position():
     # The fingers are mirror images, so the left distal after a turn to one side and back
     # is the right distal after the same turn to the other side: their difference is how
-    # much the fingers' shape remembers of the path (the hand is back at rest; the object,
-    # which lags it, 1.3 mm off the middle). Measured: 0.059 rad held in length, 0.126 held
-    # in tension (without the palm's collision geometry 0.066 and 0.21).
+    # much the fingers' shape remembers of the path (the hand is back at rest). Measured with
+    # the operator's 3000 N/m grip: 0.0036 rad held in length, 0.074 held in tension (with
+    # a 1000 N/m grip, which let the object lag the hand by 1.3 mm, 0.059 and 0.126).
     left, right, depth_m = _distal_after_a_turn_and_back(50000.0)
-    assert abs(left - right) < 0.08, (left, right)
+    assert abs(left - right) < 0.02, (left, right)
     # The wrap pulls the turned cylinder toward the palm (without the palm's collision
     # geometry it went 1.0-1.1 mm into the palm's box); the palm stops it within its
     # compliant contact's penetration.
     assert depth_m < 2e-4, depth_m
     # Held at constant tension the fingers keep whatever wrap the turn left them.
     left, right, _ = _distal_after_a_turn_and_back(None)
-    assert abs(left - right) > 0.1, (left, right)
+    assert abs(left - right) > 0.05, (left, right)
 
 
 def test_a_new_dataset_sets_the_earlier_runs_aside(tmp_path):
@@ -178,6 +178,9 @@ def test_a_models_provenance_names_the_modules_of_its_runs(record):
     [rig] = meta["rigs"]
     assert rig["grasp"]["tendon_stiffness_N_m"] == 50000.0
     assert rig["scene"]["skin"]["hunt_crossley_dissipation_s_per_m"] == 300.0
+    # The operator's grip is the scene's, not the run's draw of its turning axis.
+    assert rig["scene"]["hand"]["force_stiffness_N_m"] == 3000.0
+    assert "axis_offset_m" not in rig["scene"]["hand"]
     assert _provenance(Path("d"), [aligned, aligned])["rigs"] == [rig]
     # The gripper and module model files are part of the rig, the object's is not.
     assert sorted(rig["scene"]["models"]) == ["package://drake_tacto/sdf/tactile_module.sdf",

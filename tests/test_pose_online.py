@@ -134,3 +134,10 @@ def test_live_warns_when_the_model_was_trained_on_another_rig(tmp_path):
                        extra={"device_seeds": [0], "rigs": [older]})
     with pytest.warns(RigMismatchWarning, match=r"grasp.tendon_stiffness_N_m: None -> 50000"):
         run_live(other, duration_s=0.1)
+    # The operator's grip is part of the rig (models before session 20 held it at 1000 N/m).
+    softer = json.loads(json.dumps(rig))
+    softer["scene"]["hand"]["force_stiffness_N_m"] = 1000.0
+    softer = save_model(tmp_path / "softer.safetensors", model,
+                        extra={"device_seeds": [0], "rigs": [softer]})
+    with pytest.warns(RigMismatchWarning, match=r"scene.hand.force_stiffness_N_m: 1000.0 -> 3000"):
+        run_live(softer, duration_s=0.1)

@@ -299,11 +299,16 @@ def model_digests(scenario: Scenario) -> dict[str, str]:
 
 def scene_physics(scenario: Scenario) -> dict[str, Any]:
     """The scene file's physics that a run depends on (which GenerateConfig names but does
-    not hold): plant step [s], contact approximation, skin settings, and the digests of its
-    model files (:func:`model_digests`)."""
+    not hold): plant step [s], contact approximation, skin settings, the operator's grip
+    (``hand``: its stiffness and damping; the turning axis's offset is drawn per run from
+    :class:`OperatorConfig`) and the digests of its model files (:func:`model_digests`)."""
+    hand = None
+    if scenario.operator is not None:
+        hand = {k: v for k, v in asdict(scenario.operator).items() if k != "axis_offset_m"}
     return {"time_step_s": scenario.time_step_s,
             "discrete_contact_approximation": scenario.discrete_contact_approximation,
             "skin": json.loads(json.dumps(asdict(scenario.tactile.skin))),
+            "hand": json.loads(json.dumps(hand)),
             "models": model_digests(scenario)}
 
 
