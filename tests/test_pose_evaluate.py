@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import json
+import os
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from sklearn.metrics import (
     r2_score,
 )
 
+from drake_tacto.learning.pose import evaluate
 from drake_tacto.learning.pose.evaluate import (
     EvalConfig,
     assert_disjoint_rows,
@@ -182,6 +184,29 @@ def test_window_sweep_in_two_processes_gives_the_same_fits(dataset, tmp_path):
     assert (tmp_path / "two" / "models" / "lstm_w10.safetensors").is_file()
     with pytest.raises(ValueError, match="workers must be at least 1"):
         run_window_sweep(dataset, tmp_path / "x", config=config, workers=0)
+
+
+def _dying_worker(*args: object) -> None:
+    """Stands in for the sweep's worker in its spawned process, and dies there."""
+    os._exit(3)
+
+
+def test_a_dead_worker_keeps_the_main_process_fits(dataset, tmp_path, monkeypatch):
+    """A worker process that dies (killed, out of memory) costs its iterations only: the
+    tables of the others are written and the error names what is missing."""
+    config = dataclasses.replace(TINY, windows=(10,), sweep_models=(), distill_kind=None,
+                                 compare_models=("lstm", "ridge"))
+    monkeypatch.setattr(evaluate, "_sweep_fits_worker", _dying_worker)
+    out = tmp_path / "sweep"
+    with pytest.raises(RuntimeError, match=r"worker process failed \(iterations \[1\]"):
+        run_window_sweep(dataset, out, "quick", "cpu", 7, config=config, progress=False,
+                         workers=2)
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["missing_iterations"] == [1]
+    with open(out / "cv_results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["model"], r["iteration"]) for r in rows} == {("lstm", "0"), ("ridge", "0")}
+    assert len(rows) == 2 * TINY.n_splits
 
 
 def test_a_new_sweep_sets_the_earlier_one_aside(dataset, tmp_path, monkeypatch):

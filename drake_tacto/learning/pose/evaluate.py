@@ -28,6 +28,7 @@ import json
 import os
 import platform
 from collections.abc import Iterable, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -719,19 +720,45 @@ def run_window_sweep(
                 runs, config, device, seed, groups[0], out_dir, meta, progress)
         finally:
             torch.set_num_threads(before)
-        for future in futures:
-            fits += future.result()
+        worker_fits, failures = collect_worker_fits(futures, groups[1:])
+        fits += worker_fits
     finally:
         if pool:
             pool.shutdown(cancel_futures=True)
     files += more
+    if failures:  # keep what this process fitted: the tables say which iterations they hold
+        missing = sorted(i for group, _ in failures for i in group)
+        files[0] = report.write_json(out_dir / "config.json", {
+            **meta, "config": config.to_dict(), "workers": workers,
+            "missing_iterations": missing})
     order = {(w, k): i for i, (w, k) in enumerate(_sweep_plan(config))}
     fits.sort(key=lambda f: (order[f.window, f.kind], f.fold, f.iteration))
     window_rows, comparison_rows, tables = _write_summaries(
         out_dir, fits, architectures, details, config, runs
     )
     files += tables
+    if failures:
+        reasons = "; ".join(f"iterations {group}: {exc!r}" for group, exc in failures)
+        raise RuntimeError(
+            f"pose evaluate: a worker process failed ({reasons}); the tables in {out_dir} "
+            f"hold the other iterations only (config.json: missing_iterations)")
     return SweepResult(out_dir, fits, window_rows, comparison_rows, files)
+
+
+def collect_worker_fits(
+    futures: Sequence[Future[list[FitResult]]], groups: Sequence[list[int]]
+) -> tuple[list[FitResult], list[tuple[list[int], BaseException]]]:
+    """The fits of every worker that finished, and (its iterations, exception) for every
+    one that raised or died (a killed worker process breaks the pool: the exception is a
+    ``BrokenProcessPool``)."""
+    fits: list[FitResult] = []
+    failures: list[tuple[list[int], BaseException]] = []
+    for group, future in zip(groups, futures, strict=True):
+        try:
+            fits += future.result()
+        except Exception as exc:  # noqa: BLE001 (reported with the iterations it cost)
+            failures.append((group, exc))
+    return fits, failures
 
 
 def _sweep_plan(config: EvalConfig) -> list[tuple[int, str]]:
