@@ -287,6 +287,8 @@ def test_window_sweep_outputs(dataset, tmp_path):
     comparison = (tmp_path / "model_comparison.md").read_text()
     assert "| GRU (compact) | GRU 4 |" in comparison
     assert "| LSTM (compact), distilled | LSTM 4, distilled from the LSTM |" in comparison
+    assert "| Ridge regressor, α tuned per fold | ridge, alpha per fold from (" in comparison
+    assert ") on validation |" in comparison  # TINY selects on the validation block
     with (tmp_path / "cv_results.csv").open() as f:
         rows = list(csv.DictReader(f))
     seeds = {int(r["seed"]) for r in rows if r["model"] == "lstm"}

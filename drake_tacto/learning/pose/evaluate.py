@@ -395,7 +395,8 @@ class FitResult:
     val_index: np.ndarray
     y_pred: np.ndarray
     ridge_alpha: float | None = None
-    """The ridge penalty of a ridge fit (chosen on validation for ``ridge_tuned``)."""
+    """The ridge penalty of a ridge fit (chosen per fold for ``ridge_tuned``, see
+    ``EvalConfig.epoch_selection``)."""
 
 
 @dataclass
@@ -808,7 +809,9 @@ def _sweep(
         )
         if kind == "ridge_tuned":
             alphas = ", ".join(f"{a:g}" for a in config.ridge_alphas)
-            architectures[kind] = f"ridge, alpha per fold from ({alphas}) on validation"
+            where = ("on validation" if config.epoch_selection == "validation"
+                     else "on the last training windows (inner)")
+            architectures[kind] = f"ridge, alpha per fold from ({alphas}) {where}"
         if spec.kind in LINEAR_KINDS and 0 not in iterations:
             continue  # deterministic: fitted once, by the process that runs iteration 0
         result = cross_validate(

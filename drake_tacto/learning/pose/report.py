@@ -34,7 +34,7 @@ MODEL_NAMES = {
     "lstm_distilled": "LSTM (compact), distilled",
     "gru_distilled": "GRU (compact), distilled",
     "ridge": "Ridge regressor",
-    "ridge_tuned": "Ridge regressor, α chosen on validation",
+    "ridge_tuned": "Ridge regressor, α tuned per fold",
     "linear": "Linear regressor",
 }
 """Display name of each model name of the cross-validation (a kind, or ``{kind}_distilled``
