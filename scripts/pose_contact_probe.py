@@ -46,15 +46,14 @@ def main() -> None:
             surface = info.contact_surface()
             bodies = [plant.GetBodyFromFrameId(inspector.GetFrameId(g))
                       for g in (surface.id_M(), surface.id_N())]
-            for body, other in ((bodies[0], bodies[1]), (bodies[1], bodies[0])):
-                body = body.index()
-                if body not in skins:
+            for skin, other in ((bodies[0], bodies[1]), (bodies[1], bodies[0])):
+                if skin.index() not in skins:
                     continue
                 partner = plant.GetModelInstanceName(other.model_instance())
-                X_WS = plant.EvalBodyPoseInWorld(plant_context, plant.get_body(body))
+                X_WS = plant.EvalBodyPoseInWorld(plant_context, skin)
                 p_SC_mm = 1e3 * (X_WS.inverse() @ surface.centroid())
                 force_N = np.linalg.norm(info.F_Ac_W().translational())
-                rows.append(f"{skins[body]} ({p_SC_mm[0]:.1f}, {p_SC_mm[1]:.1f}, "
+                rows.append(f"{skins[skin.index()]} ({p_SC_mm[0]:.1f}, {p_SC_mm[1]:.1f}, "
                             f"{p_SC_mm[2]:.1f}) mm {force_N:.2f} N from {partner}")
         rows += ["point contact"] * results.num_point_pair_contacts()
         print(f"t = {t:.2f} s: " + "; ".join(sorted(rows)), flush=True)

@@ -697,8 +697,12 @@ def run_window_sweep(
     if earlier is not None and progress:
         tqdm.write(f"moved the earlier sweep in {out_dir} to {earlier}")
     meta = _provenance(dataset_dir, runs, profile=profile, device=device, seed=seed)
-    files = [report.write_json(out_dir / "config.json", {**meta, "config": config.to_dict(),
-                                                         "workers": workers})]
+
+    def write_config(**extra: Any) -> Path:
+        return report.write_json(out_dir / "config.json", {
+            **meta, "config": config.to_dict(), "workers": workers, **extra})
+
+    files = [write_config()]
     files.append(report.write_alignment_csv(out_dir / "alignment.csv", runs))
     workers = min(workers, config.iterations)
     groups = [list(range(g, config.iterations, workers)) for g in range(workers)]
@@ -728,10 +732,8 @@ def run_window_sweep(
             pool.shutdown(cancel_futures=True)
     files += more
     if failures:  # keep what this process fitted: the tables say which iterations they hold
-        missing = sorted(i for group, _ in failures for i in group)
-        files[0] = report.write_json(out_dir / "config.json", {
-            **meta, "config": config.to_dict(), "workers": workers,
-            "missing_iterations": missing})
+        files[0] = write_config(
+            missing_iterations=sorted(i for group, _ in failures for i in group))
     order = {(w, k): i for i, (w, k) in enumerate(_sweep_plan(config))}
     fits.sort(key=lambda f: (order[f.window, f.kind], f.fold, f.iteration))
     window_rows, comparison_rows, tables = _write_summaries(
