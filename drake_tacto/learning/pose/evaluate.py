@@ -725,22 +725,20 @@ def run_window_sweep(
                 runs, config, device, seed, groups[0], out_dir, meta, progress)
         finally:
             torch.set_num_threads(before)
-        worker_fits, failures = collect_worker_fits(futures, groups[1:])
+        worker_fits, failures = _collect_worker_fits(futures, groups[1:])
         fits += worker_fits
     finally:
         if pool:
             pool.shutdown(cancel_futures=True)
     files += more
-    if failures:  # keep what this process fitted: the tables say which iterations they hold
-        files[0] = write_config(
-            missing_iterations=sorted(i for group, _ in failures for i in group))
     order = {(w, k): i for i, (w, k) in enumerate(_sweep_plan(config))}
     fits.sort(key=lambda f: (order[f.window, f.kind], f.fold, f.iteration))
     window_rows, comparison_rows, tables = _write_summaries(
         out_dir, fits, architectures, details, config, runs
     )
     files += tables
-    if failures:
+    if failures:  # the tables above keep what the other processes fitted
+        write_config(missing_iterations=sorted(i for group, _ in failures for i in group))
         reasons = "; ".join(f"iterations {group}: {exc!r}" for group, exc in failures)
         raise RuntimeError(
             f"pose evaluate: a worker process failed ({reasons}); the tables in {out_dir} "
@@ -748,7 +746,7 @@ def run_window_sweep(
     return SweepResult(out_dir, fits, window_rows, comparison_rows, files)
 
 
-def collect_worker_fits(
+def _collect_worker_fits(
     futures: Sequence[Future[list[FitResult]]], groups: Sequence[list[int]]
 ) -> tuple[list[FitResult], list[tuple[list[int], BaseException]]]:
     """The fits of every worker that finished, and (its iterations, exception) for every
