@@ -526,6 +526,40 @@ def test_every_buffered_tick_is_the_plant_state_at_its_time(name, duration_s):
     assert checked >= 8 and len(np.unique([s[4:7].round(9).tobytes() for s in states.values()])) > 10
 
 
+def test_the_sensors_add_no_simulator_stop_per_tick():
+    # The tick buffer updates with the plant's steps; only the bank's and the filters'
+    # updates (once per block, between steps) may add stops of their own.
+    s = scenario("module_press", noise_free=True)
+    steps = {}
+    for sensors in (False, True):
+        diagram, scene = build_driven_diagram(s, seed=0, sensors=sensors)
+        sim = Simulator(diagram)
+        sim.Initialize()
+        sim.AdvanceTo(0.3)
+        steps[sensors] = sim.get_num_steps_taken()
+    blocks = round(0.3 / s.tactile.update_period_s)
+    assert steps[False] == round(0.3 / s.time_step_s)
+    assert steps[False] < steps[True] <= steps[False] + 2 * blocks + 1, steps
+
+
+def test_the_tick_buffer_refuses_a_plant_stepped_by_a_discrete_update():
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+    from pydrake.systems.framework import DiagramBuilder
+
+    from drake_tacto import MODELS_DIR
+    from drake_tacto.systems.tactile import TactileConfig, TactileModuleHandles, add_tactile_sensors
+
+    builder = DiagramBuilder()
+    plant, _ = AddMultibodyPlant(MultibodyPlantConfig(time_step=0.001,
+                                                      use_sampled_output_ports=False), builder)
+    (instance,) = Parser(plant).AddModels(str(MODELS_DIR / "sdf" / "tactile_module.sdf"))
+    plant.Finalize()
+    with pytest.raises(ValueError, match=r"unrestricted update .*use_sampled_output_ports"):
+        add_tactile_sensors(builder, plant, [TactileModuleHandles("m", instance)],
+                            TactileConfig())
+
+
 def test_a_run_started_between_sensor_blocks_is_refused_clearly():
     """The tick buffer's holds have recorded nothing before a run's start: started off a
     block boundary, the first block would hold empty ticks; started on one (here the second

@@ -38,7 +38,7 @@ from pydrake.systems.framework import (
     NumericParameterIndex,
     OutputPort,
 )
-from pydrake.systems.primitives import Multiplexer, ZeroOrderHold
+from pydrake.systems.primitives import Demultiplexer, Multiplexer, ZeroOrderHold
 from pydrake.systems.sensors import Accelerometer, Gyroscope
 
 from drake_tacto.systems.blocks import BARO_CHANNELS, MARG_CHANNELS, BlockLayout
@@ -414,6 +414,27 @@ def process_ticks(ticks: np.ndarray, internal: np.ndarray, t_end: float, h: floa
             internal[o_prev + m * TICK_SIZE + q] = ticks[n_ticks - 1, m, q]
 
 
+@numba.njit(cache=True)
+def update_block(ticks_flat: np.ndarray, internal: np.ndarray, t_now: float, period: float,
+                 h: float, seed: int, mp: np.ndarray, c: np.ndarray, baro_block: np.ndarray,
+                 max_baro: int, marg_block: np.ndarray, max_marg: int) -> bool:
+    """The bank's update at ``t_now`` = m·period − h/2: :func:`process_ticks` on the flat tick
+    buffer, in place. False (nothing written) if a tick was never recorded: a zero-order
+    hold that has not fired holds zeros, no unit quaternion.
+    """
+    n_modules = mp.shape[0]
+    ticks = ticks_flat.reshape(-1, n_modules, TICK_SIZE)
+    for i in range(ticks.shape[0]):
+        for m in range(n_modules):
+            if (ticks[i, m, _Q] == 0.0 and ticks[i, m, _Q + 1] == 0.0
+                    and ticks[i, m, _Q + 2] == 0.0 and ticks[i, m, _Q + 3] == 0.0):
+                return False
+    t_end = np.round((t_now + 0.5 * h) / period) * period
+    process_ticks(ticks, internal, t_end, h, seed, mp, c, baro_block, max_baro, marg_block,
+                  max_marg)
+    return True
+
+
 # ----------------------------------------------------------------------------- Drake systems
 
 class TactileSensorBank(LeafSystem):
@@ -424,6 +445,7 @@ class TactileSensorBank(LeafSystem):
         name: TactileSensorBank
         input_ports:
         - physics_ticks
+        - current_tick
         output_ports:
         - marg_samples
         - baro_samples
@@ -442,13 +464,13 @@ class TactileSensorBank(LeafSystem):
     (for :class:`~drake_tacto.systems.madgwick.MadgwickFilter`'s ``calibration`` input).
 
     Timing: with P the update period and h the plant step, the update at t = m·P − h/2
-    publishes the samples with timestamps in ((m−1)·P, m·P]; tick i of its input is the
-    plant's state at m·P − (N−1−i)·h (the state after the step that ends there). Half a
-    tick off the plant's steps, no event of the buffer coincides with a step, whose
-    order against the plant's update would depend on how each event time was rounded
-    (at a shared instant a hold would read the state before or after the step, or skip
-    a firing and keep a value one period old). A downstream system updating every P at
-    offset 0 reads each block once, half a tick after it was published.
+    publishes the samples with timestamps in ((m−1)·P, m·P]; tick i of ``physics_ticks`` is
+    the plant's state at m·P − (N−1−i)·h (the state after the step that ends there).
+    ``current_tick`` (one tick, evaluated live) is read once, at initialisation. Half a
+    tick off the plant's steps, the update never shares an instant with a step, where its
+    order against the buffer's update would depend on how the two event times (periods P
+    and h) were rounded. A downstream system updating every P at offset 0 reads each block
+    once, half a tick after it was published.
 
     The seed is a numeric parameter (``set_seed``): the same seed gives the same samples.
     """
@@ -488,12 +510,12 @@ class TactileSensorBank(LeafSystem):
 
         self._seed_index = self.DeclareNumericParameter(BasicVector([float(checked_seed(seed))]))
         self.DeclareVectorInputPort("physics_ticks", self.ticks_per_update * n * TICK_SIZE)
+        self.DeclareVectorInputPort("current_tick", n * TICK_SIZE)
         self._internal = self.DeclareDiscreteState(internal)
         self._baro = self.DeclareDiscreteState(self.baro_layout.empty())
         self._marg = self.DeclareDiscreteState(self.marg_layout.empty())
-        # Every event of the tick buffer and of this update sits half a tick before a plant
-        # step: at a plant step the order of the plant's update and another event of the
-        # same time depends on floating-point rounding of the two event times.
+        # Half a tick before a plant step: at a step, whether this update came before or
+        # after the buffer's (period h) would hang on the rounding of the two event times.
         self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
         self.DeclarePeriodicDiscreteUpdateEvent(
             self.update_period_s, self.update_period_s - 0.5 * self.tick_s, self._update)
@@ -561,41 +583,35 @@ class TactileSensorBank(LeafSystem):
     def _initialize(self, context, discrete_state) -> None:  # noqa: ANN001
         """Remember the current tick (the one before the first block); emit nothing."""
         n = len(self.module_names)
-        ticks = self.get_input_port(0).Eval(context).reshape(self.ticks_per_update, n, TICK_SIZE)
+        tick = self.get_input_port(1).Eval(context).reshape(n, TICK_SIZE)
         internal = context.get_discrete_state(self._internal).value().copy()
         internal[0] = 1.0
-        internal[1: 1 + n * TICK_SIZE] = ticks[-1].ravel()
+        internal[1: 1 + n * TICK_SIZE] = tick.ravel()
         internal[1 + n * TICK_SIZE: 1 + n * TICK_SIZE + n] = [
-            _normal_load(ticks[-1, i]) for i in range(n)]
+            _normal_load(tick[i]) for i in range(n)]
         discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
 
     def _update(self, context, discrete_state) -> None:  # noqa: ANN001
         """At t = m·P − h/2: the block of samples in ((m−1)·P, m·P] (P the update period)."""
-        internal = context.get_discrete_state(self._internal).value()
+        internal = discrete_state.get_mutable_vector(self._internal).get_mutable_value()
         if internal[0] == 0.0:  # not initialised (an update forced without the Simulator)
             self._initialize(context, discrete_state)
             return
-        n = len(self.module_names)
-        ticks = self.get_input_port(0).Eval(context).reshape(self.ticks_per_update, n, TICK_SIZE)
-        if not np.all(np.any(ticks[:, :, _Q:_Q + 4] != 0.0, axis=2)):
-            # A zero-order hold that has not fired yet holds zeros (no unit quaternion).
+        # One kernel call writes the new state in place: each Python operation here costs
+        # several microseconds in the loop, where the plant's step has evicted the caches.
+        seed = int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0))
+        mp, c = self._packed_params(seed)
+        if not update_block(self.get_input_port(0).Eval(context), internal, context.get_time(),
+                            self.update_period_s, self.tick_s, seed, mp, c,
+                            discrete_state.get_mutable_vector(self._baro).get_mutable_value(),
+                            self.baro_layout.max_samples,
+                            discrete_state.get_mutable_vector(self._marg).get_mutable_value(),
+                            self.marg_layout.max_samples):
             raise ValueError(
                 f"tactile sensors: at t = {context.get_time():.6f} s the tick buffer holds "
                 f"ticks that were never recorded: a simulation must start at a multiple of "
                 f"tactile.update_period_s ({self.update_period_s} s), e.g. at 0, or from the "
                 f"discrete state of one that ran there")
-        internal = internal.copy()
-        seed = int(context.get_numeric_parameter(self._seed_index).GetAtIndex(0))
-        mp, c = self._packed_params(seed)
-        baro = np.empty(self.baro_layout.size)
-        marg = np.empty(self.marg_layout.size)
-        period = self.update_period_s
-        t_end = round((context.get_time() + 0.5 * self.tick_s) / period) * period
-        process_ticks(ticks, internal, t_end, self.tick_s, seed, mp, c,
-                      baro, self.baro_layout.max_samples, marg, self.marg_layout.max_samples)
-        discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
-        discrete_state.get_mutable_vector(self._baro).SetFromVector(baro)
-        discrete_state.get_mutable_vector(self._marg).SetFromVector(marg)
 
 
 #: Length of each compliant distance constraint of the ``springs`` compliance [m].
@@ -714,11 +730,16 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
 
     Per module: Drake ``Accelerometer`` and ``Gyroscope`` at the chip frame on the skin body,
     the skin's state and generalized contact force, multiplexed into ``TICK_SIZE`` values;
-    staggered zero-order holds keep the last N ticks for the bank's batched update.
+    a shift register of C++ systems keeps the last N ticks for the bank's batched update.
     """
     tick_s = plant.time_step()
     if tick_s <= 0:
         raise ValueError("the tactile sensors need a discrete MultibodyPlant (time_step_s > 0)")
+    if plant.GetUniquePeriodicDiscreteUpdateAttribute() is not None:
+        # A step made as a discrete update would run beside the register's, from the state
+        # before it: every tick one step old.
+        raise ValueError("the tactile sensors need a plant whose step is an unrestricted "
+                         "update (MultibodyPlantConfig.use_sampled_output_ports=True)")
     gravity = plant.gravity_field().gravity_vector()
     per_module = []
     for mod in modules:
@@ -755,34 +776,32 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
     for i, ports in enumerate(per_module):
         for j, port in enumerate(ports):
             builder.Connect(port, tick.get_input_port(4 * i + j))
-    n = bank.ticks_per_update
-    # Two levels of staggered zero-order holds buffer the last n = k·l ticks with k + l − 2
-    # C++ systems: level 1 (period k ticks, offsets 1..k−1) gives blocks of k ticks, level 2
-    # (period n ticks, offsets k, 2k, ...) keeps l − 1 earlier blocks. Oldest first.
-    k = min((d for d in range(1, n + 1) if n % d == 0), key=lambda d: d + n // d)
-    blocks = _staggered(builder, tick.get_output_port(), k, 1, tick_s, width, "tactile.tick")
-    window = _staggered(builder, blocks, n // k, k, tick_s, k * width, "tactile.block")
+    window = _tick_window(builder, tick.get_output_port(), bank.ticks_per_update, tick_s, width)
     builder.Connect(window, bank.get_input_port(0))
+    builder.Connect(tick.get_output_port(), bank.get_input_port(1))
     return bank
 
 
-def _staggered(builder: DiagramBuilder, source: OutputPort, count: int, stride: int,
-               tick_s: float, width: int, name: str) -> OutputPort:
-    """``count`` consecutive samples of ``source`` spaced ``stride`` ticks, oldest first.
+def _tick_window(builder: DiagramBuilder, source: OutputPort, n: int, tick_s: float,
+                 width: int) -> OutputPort:
+    """The last ``n`` ticks of ``source``, oldest first: a shift register of C++ systems.
 
-    Hold j (period count·stride ticks, offset (j+1)·stride ticks less half a tick) keeps the
-    sample taken (count−1−j)·stride ticks before the holds' common period ends; the newest
-    is ``source``. Half a tick off the plant's steps, every hold reads the plant's state
-    after its step: at a step instant the order would depend on rounding (see
-    :class:`TactileSensorBank`).
+    One zero-order hold of ``n`` ticks updates with the plant: period one step, offset 0,
+    the plant's own event time computed alike, so the two always share the instant, where
+    the simulator runs the plant's step (an unrestricted update) before every discrete
+    update. The hold then drops its oldest tick and appends ``source`` evaluated on the
+    state after the step. One simulator stop per step, as for the bare plant.
     """
-    if count == 1:
-        return source
-    mux = builder.AddNamedSystem(f"{name}_window", Multiplexer([width] * count))
-    for j in range(count - 1):
-        hold = builder.AddNamedSystem(f"{name}_hold_{j + 1}", ZeroOrderHold(
-            count * stride * tick_s, width, ((j + 1) * stride - 0.5) * tick_s))
-        builder.Connect(source, hold.get_input_port())
-        builder.Connect(hold.get_output_port(), mux.get_input_port(j))
-    builder.Connect(source, mux.get_input_port(count - 1))
-    return mux.get_output_port()
+    register = builder.AddNamedSystem("tactile.tick_register",
+                                      ZeroOrderHold(tick_s, n * width, 0.0))
+    if n == 1:
+        builder.Connect(source, register.get_input_port())
+    else:
+        kept = builder.AddNamedSystem("tactile.tick_kept", Demultiplexer([width, (n - 1) * width]))
+        shifted = builder.AddNamedSystem("tactile.tick_shifted",
+                                         Multiplexer([(n - 1) * width, width]))
+        builder.Connect(register.get_output_port(), kept.get_input_port())
+        builder.Connect(kept.get_output_port(1), shifted.get_input_port(0))
+        builder.Connect(source, shifted.get_input_port(1))
+        builder.Connect(shifted.get_output_port(), register.get_input_port())
+    return register.get_output_port()
