@@ -10,6 +10,7 @@ import pytest
 from pydrake.math import RigidTransform, RotationMatrix
 
 import drake_tacto.envs  # noqa: F401 (registration)
+from drake_tacto import DIAGRAMS_DIR
 from drake_tacto.envs.extract import (
     ORIENTATIONS_DEG,
     ExtractionConfig,
@@ -31,6 +32,7 @@ from drake_tacto.learning.extract_planner import (
     PlannerConfig,
     straight_pull_actions,
 )
+from drake_tacto.scene import load_scenario
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
@@ -289,3 +291,14 @@ def test_arm_ik_reaches_a_grasp_point_that_stalls_the_solver_from_its_default_se
     positions[:4] = q
     plant.SetPositions(context, arm, positions)
     np.testing.assert_allclose(end_effector_pose(plant, context).translation(), p_WE, atol=2e-4)
+
+
+def test_steps_that_end_between_sensor_blocks_are_refused():
+    """An observation at a step's end reads the latest block: a step of 1.5 blocks would read
+    samples up to half a block old."""
+    period = load_scenario(DIAGRAMS_DIR / "peg_vertical.yaml").tactile.update_period_s
+    for key in ("step_time_s", "settle_s"):
+        with pytest.raises(ValueError, match=rf"ExtractionConfig\.{key} .* whole number of "
+                                             rf"sensor blocks \(peg_vertical\.yaml: "
+                                             rf"tactile\.update_period_s = {period} s\)"):
+            PegExtractionTask(ExtractionConfig(**{key: 1.5 * period}))

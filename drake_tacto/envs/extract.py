@@ -106,9 +106,9 @@ class ExtractionConfig:
     orientation_deg: float | None = 0.0
     """Hole orientation φ [deg]; None draws one of ``ORIENTATIONS_DEG`` per episode."""
     step_time_s: float = 0.1
-    """Simulated time per action [s]."""
+    """Simulated time per action [s]; a whole number of the scene's sensor blocks."""
     settle_s: float = 0.2
-    """Simulated time the grasp settles at reset [s]."""
+    """Simulated time the grasp settles at reset [s]; a whole number of sensor blocks."""
     motion: MotionConfig = field(default_factory=MotionConfig)
     squeeze_m: float = 0.0014
     """Jaw command past contact [m] (jaw PD 2000 N/m: about 2.7 N of grip)."""
@@ -190,6 +190,19 @@ def placed_scenario(peg: str, orientation_deg: float) -> Scenario:
     return scenario
 
 
+def _check_whole_blocks(config: ExtractionConfig) -> None:
+    """Steps and the settling must end on sensor blocks: the observation reads the latest
+    samples and orientations, which advance one ``tactile.update_period_s`` block at a time."""
+    source = f"peg_{config.peg}.yaml"
+    period = load_scenario(DIAGRAMS_DIR / source).tactile.update_period_s
+    for key in ("step_time_s", "settle_s"):
+        blocks = getattr(config, key) / period
+        if round(blocks) < 1 or abs(blocks - round(blocks)) > 1e-6:
+            raise ValueError(f"ExtractionConfig.{key} ({getattr(config, key)} s) must be a "
+                             f"whole number of sensor blocks ({source}: "
+                             f"tactile.update_period_s = {period} s)")
+
+
 class PegExtractionTask(Task):
     """The task behind ``drake_tacto/PegExtraction-v0`` (see the module docstring)."""
 
@@ -198,6 +211,7 @@ class PegExtractionTask(Task):
         """Stores the settings and defines the spaces; scenes are built on demand."""
         self.config = config or ExtractionConfig()
         self.spec = peg_spec(self.config.peg)
+        _check_whole_blocks(self.config)
         self.meshcat = meshcat
         self.action_space = gym.spaces.Discrete(len(ACTIONS))
         high = np.array([20.0] * 3 + [math.pi] * 2 + [3.0] * 2 + [1.0] * 8, dtype=np.float32)
