@@ -28,6 +28,7 @@ from drake_tacto.systems.tactile import (
     SKIN_COMPLIANCES,
     TactileConfig,
     fastest_rate_hz,
+    whole_steps,
 )
 
 
@@ -339,11 +340,8 @@ def _value_rules(s: Scenario) -> list[tuple[str, bool, str]]:
         ("madgwick.rest_acc_tol_m_s2", s.madgwick.rest_acc_tol_m_s2 >= 0, "must not be negative"),
         ("madgwick.rest_gyro_tol_rad_s", s.madgwick.rest_gyro_tol_rad_s >= 0,
          "must not be negative"),
-        ("tactile.update_period_s", t.update_period_s > 0
-         and t.update_period_s >= s.time_step_s - 1e-12
-         and abs(t.update_period_s / s.time_step_s - round(t.update_period_s / s.time_step_s))
-         < 1e-6, f"must be a positive whole number of plant steps (time_step_s "
-                 f"{s.time_step_s} s)"),
+        ("tactile.update_period_s", whole_steps(t.update_period_s, s.time_step_s) > 0,
+         f"must be a positive whole number of plant steps (time_step_s {s.time_step_s} s)"),
         ("tactile.device_seed", t.device_seed is None or 0 <= t.device_seed <= MAX_SEED,
          f"must be in 0 … {MAX_SEED}"),
         ("tactile.barometer.rate_hz", baro.rate_hz > 0, "must be positive"),

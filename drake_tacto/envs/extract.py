@@ -88,6 +88,7 @@ from drake_tacto.learning.extract_motion import (
 from drake_tacto.learning.extract_pegs import PegSpec, peg_spec
 from drake_tacto.scene import Scenario, load_scenario
 from drake_tacto.systems.madgwick import quaternion_delta
+from drake_tacto.systems.tactile import whole_steps
 
 ORIENTATIONS_DEG: tuple[float, ...] = (0.0, 45.0, 90.0, 135.0)
 """The thesis' hole orientations [deg]."""
@@ -196,8 +197,7 @@ def _check_whole_blocks(config: ExtractionConfig) -> None:
     source = f"peg_{config.peg}.yaml"
     period = load_scenario(DIAGRAMS_DIR / source).tactile.update_period_s
     for key in ("step_time_s", "settle_s"):
-        blocks = getattr(config, key) / period
-        if round(blocks) < 1 or abs(blocks - round(blocks)) > 1e-6:
+        if not whole_steps(getattr(config, key), period):
             raise ValueError(f"ExtractionConfig.{key} ({getattr(config, key)} s) must be a "
                              f"whole number of sensor blocks ({source}: "
                              f"tactile.update_period_s = {period} s)")

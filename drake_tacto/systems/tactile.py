@@ -62,6 +62,14 @@ def fastest_rate_hz(rate_hz: float, rate_spread: float) -> float:
     return rate_hz * (1.0 + 4.0 * rate_spread)
 
 
+def whole_steps(duration_s: float, step_s: float) -> int:
+    """``duration_s`` / ``step_s`` if that is a whole number n ≥ 1 (to 1e-6 of a step), else 0."""
+    if not step_s > 0:
+        return 0
+    n = round(duration_s / step_s)
+    return n if n >= 1 and abs(duration_s / step_s - n) < 1e-6 else 0
+
+
 def checked_seed(seed: int, key: str = "seed") -> int:
     """``seed`` as an int in 0 … MAX_SEED, or a ValueError naming ``key``."""
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed <= MAX_SEED:
@@ -481,11 +489,10 @@ class TactileSensorBank(LeafSystem):
         self.module_names = list(module_names)
         self.config = config
         self.tick_s = float(tick_s)
-        ticks = config.update_period_s / tick_s
-        if not (round(ticks) >= 1 and abs(ticks - round(ticks)) < 1e-6):
+        self.ticks_per_update = whole_steps(config.update_period_s, tick_s)
+        if not self.ticks_per_update:
             raise ValueError(f"tactile.update_period_s ({config.update_period_s} s) must be a "
                              f"positive whole number of plant steps ({tick_s} s)")
-        self.ticks_per_update = round(ticks)
         self.update_period_s = self.ticks_per_update * self.tick_s
         n = len(self.module_names)
         b, m = config.barometer, config.marg
