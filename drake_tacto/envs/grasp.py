@@ -284,7 +284,11 @@ class GraspAttemptSequencer(LeafSystem):
     phases of the module docstring with a periodic update every ``tick_s``. Outputs are
     state: ``arm.q_cmd`` [4, rad] and ``gripper.q_cmd`` [1, m] for the scene,
     ``observation`` [14] as in the module docstring (latched at the grasp moment),
-    ``attempt_state`` [y_target (m), attempts started, guard stopped (0/1)].
+    ``attempt_state`` [y_target (m), attempts started, guard stopped (0/1)]. The sensors'
+    latest samples there are those of the sensor block that ended 40 ms before it (50 ms
+    blocks; the jaws' ramp ends with that block): in 12 seeded episodes of the defaults
+    they differ from the next block's by 1–2 barometer counts on average (4 at most) and
+    by at most 0.54° in orientation.
 
     With a policy that updates at t = k T (``LearnedPolicySystem`` with
     ``update_period_s = T``), attempt k uses the observation of attempt k − 1 (it is
