@@ -16,8 +16,8 @@ Nothing reads an object's pose. Each stream has its own clock (rate offset per r
 per-sample timing jitter) and its own timestamps.
 
 Cost: Python callbacks cost about 0.1 ms each, so the per-tick work is done in C++ systems
-(sensors, and two levels of staggered zero-order holds that together buffer the last N
-physics ticks) and a single Python update every ``update_period_s`` processes the whole buffer for all
+(sensors, and a zero-order hold that shifts the last N physics ticks along at every plant
+step) and a single Python update every ``update_period_s`` processes the whole buffer for all
 modules and streams in one numba kernel.
 """
 
