@@ -30,11 +30,9 @@ GROUPS = {"all": "", "barometers": "counts", "accelerometers": "acc", "gyroscope
 ALPHAS = 10.0 ** np.arange(-2, 5)
 
 
-def best_ridge(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray
-               ) -> tuple[float, float]:
-    """(best validation R², its penalty) over :data:`ALPHAS`."""
-    return max((r2_score(y_va, Ridge(alpha=a).fit(x_tr, y_tr).predict(x_va)), float(a))
-               for a in ALPHAS)
+def best_ridge(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, y_va: np.ndarray) -> float:
+    """The best validation R² over the penalties :data:`ALPHAS`."""
+    return max(r2_score(y_va, Ridge(alpha=a).fit(x_tr, y_tr).predict(x_va)) for a in ALPHAS)
 
 
 def main() -> None:
@@ -58,10 +56,10 @@ def main() -> None:
         for group, key in GROUPS.items():
             cols = np.array([i for i, n in enumerate(names) if key in n], dtype=int)
             a, b = x_tr[:, :, cols], x_va[:, :, cols]
-            r2, _ = best_ridge(a.reshape(len(a), -1), train.y, b.reshape(len(b), -1), val.y)
-            scores.setdefault(f"ridge, window, {group}", []).append(r2)
-            r2, _ = best_ridge(a[:, -1], train.y, b[:, -1], val.y)
-            scores.setdefault(f"ridge, last row, {group}", []).append(r2)
+            scores.setdefault(f"ridge, window, {group}", []).append(best_ridge(
+                a.reshape(len(a), -1), train.y, b.reshape(len(b), -1), val.y))
+            scores.setdefault(f"ridge, last row, {group}", []).append(
+                best_ridge(a[:, -1], train.y, b[:, -1], val.y))
 
         def stats(x: np.ndarray) -> np.ndarray:
             return np.concatenate([x[:, -1], x.mean(1), x.std(1)], axis=1)

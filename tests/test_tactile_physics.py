@@ -561,7 +561,7 @@ def test_the_tick_buffer_refuses_a_plant_stepped_by_a_discrete_update():
 
 
 def test_a_run_started_between_sensor_blocks_is_refused_clearly():
-    """The tick buffer's holds have recorded nothing before a run's start: started off a
+    """The tick buffer has recorded nothing before a run's start: started off a
     block boundary, the first block would hold empty ticks; started on one (here the second
     block's start) the run is fine."""
     for start_s, ok in ((0.013, False), (0.05, True)):
