@@ -269,7 +269,7 @@ PROFILES: dict[str, ExperimentProfile] = {
     "thesis": ExperimentProfile(),
     "reduced": ExperimentProfile(conditions=("none", "all"), seeds=(0, 1), max_episodes=30),
     # Every condition on every peg over 3 seeds, a budget of 200 episodes: about an hour on
-    # one core (a censored run costs 3-5 min; docs/results.md).
+    # one core (a censored run costs 3-5 min; docs/results-history.md, chapter 4).
     "compact": ExperimentProfile(seeds=(0, 1, 2), max_episodes=200),
     "smoke": ExperimentProfile(pegs=("vertical",), conditions=("none", "all"), seeds=(0,),
                                max_episodes=3, pretrain=PretrainConfig(epochs=20)),

@@ -48,7 +48,7 @@ ENV_ID = "drake_tacto/GraspApproach-v0"
 TRAIN_ENV_KWARGS: dict[str, Any] = {"error_std_m": 0.03}
 """Training draws the camera error with σ 0.03 m, wider than the env's and the evaluation's
 0.02 m: at 0.02 m the far misses (beyond 2σ) are 5% of the episodes and a policy trained on
-them looped there (docs/results.md)."""
+them looped there (docs/results-history.md, chapter 3)."""
 
 
 @dataclass
