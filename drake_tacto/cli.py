@@ -39,7 +39,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def make_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
-    parser = argparse.ArgumentParser(prog="drake-tacto", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="drake-tacto",
+        description="Simulate Drake scenes with compliant tactile modules, and run the thesis' "
+                    "three experiments on them.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("simulate", help="simulate a scene file, optionally record a replay")
