@@ -577,3 +577,53 @@ def test_a_run_started_between_sensor_blocks_is_refused_clearly():
         else:
             with pytest.raises(ValueError, match=r"multiple of tactile\.update_period_s"):
                 sim.AdvanceTo(0.3)
+
+
+@pytest.mark.parametrize("name, duration_s", [("arm_cuboid", 1.5), ("gripper_cylinder", 0.3)])
+def test_chip_readings_equal_drakes_accelerometer_and_gyroscope(name, duration_s):
+    # The bank computes each chip's accelerometer and gyroscope from the buffered skin states;
+    # Drake's own systems, fed the plant's ports after the same step, must read the same.
+    from pydrake.systems.sensors import Accelerometer, Gyroscope
+
+    from drake_tacto.systems.tactile import _V, _chip_imu
+
+    diagram, scene = build_driven_diagram(scenario(name, noise_free=True), seed=0)
+    sim = Simulator(diagram)
+    plant, bank = scene.plant, scene.sensors
+    plant_context = plant.GetMyContextFromRoot(sim.get_context())
+    h = plant.time_step()
+    gravity = plant.gravity_field().gravity_vector()
+    drake_imus = []
+    for i, mod in enumerate(scene.modules):
+        skin = plant.GetBodyByName(mod.skin_body_name, mod.instance)
+        X_BS = plant.GetFrameByName(mod.chip_frame_name, mod.instance).GetFixedPoseInBodyFrame()
+        acc, gyro = Accelerometer(skin, X_BS, gravity), Gyroscope(skin, X_BS)
+        drake_imus.append((acc, acc.CreateDefaultContext(), gyro, gyro.CreateDefaultContext()))
+        np.testing.assert_array_equal(bank.chip_offsets_m[i], X_BS.translation())
+    sim.Initialize()
+    prev = [plant.GetPositionsAndVelocities(plant_context, m.instance).copy()
+            for m in scene.modules]
+    largest_acc, worst = 0.0, 0.0
+    for k in range(round(duration_s / h)):
+        sim.AdvanceTo((k + 0.25) * h)  # between the step at k·h and the next
+        poses = plant.get_body_poses_output_port().Eval(plant_context)
+        velocities = plant.get_body_spatial_velocities_output_port().Eval(plant_context)
+        accelerations = plant.get_body_spatial_accelerations_output_port().Eval(plant_context)
+        for i, mod in enumerate(scene.modules):
+            acc, acc_ctx, gyro, gyro_ctx = drake_imus[i]
+            for system, ctx in ((acc, acc_ctx), (gyro, gyro_ctx)):
+                system.get_body_poses_input_port().FixValue(ctx, poses)
+                system.get_body_velocities_input_port().FixValue(ctx, velocities)
+            acc.get_body_accelerations_input_port().FixValue(acc_ctx, accelerations)
+            tick = np.zeros(19)
+            tick[:13] = plant.GetPositionsAndVelocities(plant_context, mod.instance)
+            out = np.empty(6)
+            _chip_imu(prev[i][_V:_V + 6], tick, h, bank.chip_offsets_m[i],
+                      np.asarray(gravity), out)
+            expected = np.hstack([acc.get_measurement_output_port().Eval(acc_ctx),
+                                  gyro.get_measurement_output_port().Eval(gyro_ctx)])
+            worst = max(worst, np.abs(out - expected).max() / (1.0 + np.abs(expected).max()))
+            largest_acc = max(largest_acc, np.abs(expected[:3] - [0, 0, GRAVITY_M_S2]).max())
+            prev[i] = tick[:13].copy()
+    assert worst < 1e-9, worst
+    assert largest_acc > 0.5  # the chips moved: more than gravity was checked

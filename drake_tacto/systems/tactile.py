@@ -7,18 +7,22 @@ Physics to signal, per module:
 - barometer (MPL115A2-like, about 400 Hz): the normal load transmitted through the structure,
   i.e. the contact force on the skin along the module normal, low-passed by the polyurethane,
   plus a baseline, noise, 10-bit quantisation over 50–115 kPa;
-- MARG chip (LSM9DS0-like, about 970 Hz) on the skin near the contact surface: Drake's
-  Accelerometer and Gyroscope on the skin body (so the chip moves, tilts and vibrates with the
-  deformed structure), the magnetometer is Earth's field expressed in the chip frame plus a
-  hard-iron offset; bias, noise and saturation at ±2 g, ±245 dps, ±2 gauss.
+- MARG chip (LSM9DS0-like, about 970 Hz) on the skin near the contact surface: the
+  accelerometer and gyroscope of a point fixed on the skin body (so the chip moves, tilts and
+  vibrates with the deformed structure), computed from the skin's state at every plant step
+  with the formulas of Drake's ``Accelerometer`` and ``Gyroscope`` (a test holds the two to
+  1e-9 on the same Diagram); the magnetometer is Earth's field expressed in the chip frame
+  plus a hard-iron offset; bias, noise and saturation at ±2 g, ±245 dps, ±2 gauss.
 
 Nothing reads an object's pose. Each stream has its own clock (rate offset per run, phase,
 per-sample timing jitter) and its own timestamps.
 
 Cost: Python callbacks cost about 0.1 ms each, so the per-tick work is done in C++ systems
-(sensors, and a zero-order hold that shifts the last N physics ticks along at every plant
-step) and a single Python update every ``update_period_s`` processes the whole buffer for all
-modules and streams in one numba kernel.
+(a multiplexer of the plant's ports and a zero-order hold that shifts the last N physics
+ticks along at every plant step) and a single Python update every ``update_period_s``
+processes the whole buffer for all modules and streams in one numba kernel, the chips'
+accelerations and rates included: Drake's ``Accelerometer`` and ``Gyroscope`` per module
+and tick cost about a fifth of the peg scene's sensing instructions (BENCHMARKS.md).
 """
 
 import math
@@ -39,15 +43,17 @@ from pydrake.systems.framework import (
     OutputPort,
 )
 from pydrake.systems.primitives import Demultiplexer, Multiplexer, ZeroOrderHold
-from pydrake.systems.sensors import Accelerometer, Gyroscope
 
 from drake_tacto.systems.blocks import BARO_CHANNELS, MARG_CHANNELS, BlockLayout
 
-#: Per-module values buffered at every physics tick:
-#: skin state q (w, x, y, z, p_WS) and v (ω_WS, v_WS) [13], generalized contact force on the
-#: skin (torque, force in W) [6], accelerometer [3] and gyroscope [3] readings in the chip frame.
-TICK_SIZE = 25
-_Q, _F, _ACC, _GYRO = 0, 13, 19, 22
+#: Per-module values buffered at every physics tick: skin state q (w, x, y, z, p_WS) and
+#: v (ω_WS, v_WS, in W) [13], generalized contact force on the skin (torque, force in W) [6].
+TICK_SIZE = 19
+_Q, _V, _F = 0, 7, 13
+#: Per-module record of the last tick of a block: the tick, then the chip's accelerometer [3]
+#: and gyroscope [3] readings there, in the chip frame.
+RECORD_SIZE = TICK_SIZE + 6
+_ACC, _GYRO = TICK_SIZE, TICK_SIZE + 3
 
 GRAVITY_M_S2 = 9.80665
 MAX_SEED = 2**53 - 1
@@ -296,24 +302,59 @@ def _normal_load(tick: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
+def _chip_imu(v_prev: np.ndarray, tick: np.ndarray, h: float, p_SC: np.ndarray,
+              g_W: np.ndarray, out: np.ndarray) -> None:
+    """Accelerometer [m/s²] and gyroscope [rad/s] of chip point C on the skin S, in S's axes.
+
+    Drake's ``Accelerometer`` and ``Gyroscope`` at C: R_SW (a_WC − g_W) and R_SW ω_WS, with
+    a_WC = a_WSo + α_WS × p_SC_W + ω_WS × (ω_WS × p_SC_W). The skin is a free body on the
+    world, so its spatial acceleration is v̇, which a discrete plant defines as
+    (v_{n+1} − v_n) / h: ``v_prev`` holds v_n (6), ``tick`` the state after the step.
+    """
+    w, x, y, z = tick[0], tick[1], tick[2], tick[3]
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    R = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+         (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+         (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+    r0 = R[0][0] * p_SC[0] + R[0][1] * p_SC[1] + R[0][2] * p_SC[2]
+    r1 = R[1][0] * p_SC[0] + R[1][1] * p_SC[1] + R[1][2] * p_SC[2]
+    r2 = R[2][0] * p_SC[0] + R[2][1] * p_SC[1] + R[2][2] * p_SC[2]
+    w0, w1, w2 = tick[_V], tick[_V + 1], tick[_V + 2]
+    al0, al1, al2 = ((w0 - v_prev[0]) / h, (w1 - v_prev[1]) / h, (w2 - v_prev[2]) / h)
+    # ω × r, then ω × (ω × r) and α × r.
+    c0, c1, c2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0
+    a0 = ((tick[_V + 3] - v_prev[3]) / h + (al1 * r2 - al2 * r1) + (w1 * c2 - w2 * c1)
+          - g_W[0])
+    a1 = ((tick[_V + 4] - v_prev[4]) / h + (al2 * r0 - al0 * r2) + (w2 * c0 - w0 * c2)
+          - g_W[1])
+    a2 = ((tick[_V + 5] - v_prev[5]) / h + (al0 * r1 - al1 * r0) + (w0 * c1 - w1 * c0)
+          - g_W[2])
+    for q in range(3):
+        out[q] = R[0][q] * a0 + R[1][q] * a1 + R[2][q] * a2
+        out[3 + q] = R[0][q] * w0 + R[1][q] * w1 + R[2][q] * w2
+
+
+@numba.njit(cache=True)
 def _clip(v: float, lim: float) -> float:
     return -lim if v < -lim else (lim if v > lim else v)
 
 
 # Columns of the per-module parameter matrix and entries of the scalar parameter vector.
 _MP_BARO_PERIOD, _MP_BARO_PHASE, _MP_BASELINE, _MP_MARG_PERIOD, _MP_MARG_PHASE = 0, 1, 2, 3, 4
-_MP_ACC_BIAS, _MP_GYRO_BIAS, _MP_HARD_IRON, _MP_SIZE = 5, 8, 11, 14
+_MP_ACC_BIAS, _MP_GYRO_BIAS, _MP_HARD_IRON, _MP_P_SC, _MP_SIZE = 5, 8, 11, 14, 17
 (_C_BARO_JITTER, _C_SENSITIVITY, _C_ALPHA, _C_BARO_NOISE, _C_P_LO, _C_P_HI, _C_N_COUNTS,
  _C_MARG_JITTER, _C_ACC_NOISE, _C_ACC_RANGE, _C_GYRO_NOISE, _C_GYRO_RANGE, _C_MAG_NOISE,
  _C_MAG_RANGE, _C_B_W) = range(15)
-_C_SIZE = _C_B_W + 3  # B_W takes three entries
+_C_G_W = _C_B_W + 3  # B_W takes three entries, g_W the next three
+_C_SIZE = _C_G_W + 3
 
 
 @numba.njit(cache=True)
 def _internal_layout(n_modules: int) -> tuple[int, int, int, int, int]:
-    """Offsets in the internal state: init flag, prev ticks, low-pass, latest baro, latest marg."""
+    """Offsets in the internal state: init flag, prev records, low-pass, latest baro, latest marg."""
     prev = 1
-    lp = prev + n_modules * TICK_SIZE
+    lp = prev + n_modules * RECORD_SIZE
     latest_baro = lp + n_modules
     latest_marg = latest_baro + 3 * n_modules
     return 0, prev, lp, latest_baro, latest_marg
@@ -326,8 +367,8 @@ def process_ticks(ticks: np.ndarray, internal: np.ndarray, t_end: float, h: floa
     """Turn N buffered physics ticks into barometer and MARG samples for every module.
 
     ``ticks`` (N, n_modules, TICK_SIZE) holds the ticks at t_end − (N−1−i)·h. ``internal``
-    (updated in place) holds the tick before them, the low-passed normal load and each
-    module's latest samples. Samples whose timestamps fall in (t_end − N·h, t_end] are
+    (updated in place) holds the tick before them with its chip readings (``RECORD_SIZE``),
+    the low-passed normal load and each module's latest samples. Samples whose timestamps fall in (t_end − N·h, t_end] are
     written into the flat blocks (layout: :class:`BlockLayout`), values interpolated
     linearly between ticks. ``mp`` holds per-module constants, ``c`` the scalar ones.
     """
@@ -335,11 +376,18 @@ def process_ticks(ticks: np.ndarray, internal: np.ndarray, t_end: float, h: floa
     _, o_prev, o_lp, o_lb, o_lm = _internal_layout(n_modules)
     t0 = t_end - n_ticks * h
     load = np.empty(n_ticks + 1)
+    imu = np.empty((n_ticks + 1, 6))
+    last_imu = np.empty((n_modules, 6))
     baro_block[:] = np.nan
     marg_block[:] = np.nan
     p_lo, p_hi, n_counts = c[_C_P_LO], c[_C_P_HI], c[_C_N_COUNTS]
     for m in range(n_modules):
-        prev = internal[o_prev + m * TICK_SIZE: o_prev + (m + 1) * TICK_SIZE]
+        prev = internal[o_prev + m * RECORD_SIZE: o_prev + (m + 1) * RECORD_SIZE]
+        # Chip readings at the tick before the block and at each of its ticks.
+        imu[0] = prev[_ACC:_ACC + 6]
+        for i in range(n_ticks):
+            _chip_imu((prev if i == 0 else ticks[i - 1, m])[_V:_V + 6], ticks[i, m], h,
+                      mp[m, _MP_P_SC:_MP_P_SC + 3], c[_C_G_W:_C_G_W + 3], imu[i + 1])
         # Barometer: low-passed normal load at each tick.
         load[0] = internal[o_lp + m]
         for i in range(n_ticks):
@@ -389,10 +437,11 @@ def process_ticks(ticks: np.ndarray, internal: np.ndarray, t_end: float, h: floa
                 row = base + nm * 10
                 marg_block[row] = t
                 for q in range(3):
-                    acc = a[_ACC + q] * (1.0 - f) + b[_ACC + q] * f + mp[m, _MP_ACC_BIAS + q]
+                    acc = imu[j, q] * (1.0 - f) + imu[j + 1, q] * f + mp[m, _MP_ACC_BIAS + q]
                     marg_block[row + 1 + q] = _clip(
                         acc + c[_C_ACC_NOISE] * _normal(seed, 2, m, q, k), c[_C_ACC_RANGE])
-                    gyr = a[_GYRO + q] * (1.0 - f) + b[_GYRO + q] * f + mp[m, _MP_GYRO_BIAS + q]
+                    gyr = (imu[j, 3 + q] * (1.0 - f) + imu[j + 1, 3 + q] * f
+                           + mp[m, _MP_GYRO_BIAS + q])
                     marg_block[row + 4 + q] = _clip(
                         gyr + c[_C_GYRO_NOISE] * _normal(seed, 2, m, 3 + q, k), c[_C_GYRO_RANGE])
                 w = a[0] * (1.0 - f) + b[0] * f
@@ -416,10 +465,13 @@ def process_ticks(ticks: np.ndarray, internal: np.ndarray, t_end: float, h: floa
                 nm += 1
             k += 1
         marg_block[m] = nm
-    # Remember the newest tick for the next call's interpolation.
+        last_imu[m] = imu[n_ticks]
+    # Remember the newest tick and its chip readings for the next call's interpolation.
     for m in range(n_modules):
         for q in range(TICK_SIZE):
-            internal[o_prev + m * TICK_SIZE + q] = ticks[n_ticks - 1, m, q]
+            internal[o_prev + m * RECORD_SIZE + q] = ticks[n_ticks - 1, m, q]
+        for q in range(6):
+            internal[o_prev + m * RECORD_SIZE + _ACC + q] = last_imu[m, q]
 
 
 @numba.njit(cache=True)
@@ -462,7 +514,9 @@ class TactileSensorBank(LeafSystem):
         - <module>.barometer
 
     ``physics_ticks``: the last ``ticks_per_update`` ticks (oldest first) of
-    ``TICK_SIZE`` values per module (see :data:`TICK_SIZE`). ``marg_samples`` and
+    ``TICK_SIZE`` values per module (see :data:`TICK_SIZE`). ``chip_offsets_m`` holds each
+    chip's position p_SC [m] on its skin body S (the chip's axes are S's), ``gravity_W_m_s2``
+    the plant's gravity [m/s²]. ``marg_samples`` and
     ``baro_samples`` are :class:`~drake_tacto.systems.blocks.BlockLayout` blocks of the samples
     produced during the last update period (MARG: t [s], acc [m/s²], gyro [rad/s], mag
     [gauss] in the chip frame; barometer: t [s], counts, pressure [kPa]).
@@ -484,9 +538,17 @@ class TactileSensorBank(LeafSystem):
     """
 
     def __init__(self, *, module_names: list[str], config: TactileConfig, tick_s: float,
-                 seed: int = 0) -> None:
+                 seed: int = 0, chip_offsets_m: list[list[float]] | None = None,
+                 gravity_W_m_s2: tuple[float, float, float] = (0.0, 0.0, -GRAVITY_M_S2)) -> None:
         super().__init__()
         self.module_names = list(module_names)
+        n = len(self.module_names)
+        self.chip_offsets_m = np.zeros((n, 3)) if chip_offsets_m is None else np.array(
+            chip_offsets_m, dtype=float)
+        if self.chip_offsets_m.shape != (n, 3):
+            raise ValueError(f"chip_offsets_m must hold one 3-vector per module ({n}), got "
+                             f"shape {self.chip_offsets_m.shape}")
+        self.gravity_W_m_s2 = np.array(gravity_W_m_s2, dtype=float)
         self.config = config
         self.tick_s = float(tick_s)
         self.ticks_per_update = whole_steps(config.update_period_s, tick_s)
@@ -570,6 +632,7 @@ class TactileSensorBank(LeafSystem):
             mp[:, _MP_ACC_BIAS:_MP_ACC_BIAS + 3] = p.acc_bias
             mp[:, _MP_GYRO_BIAS:_MP_GYRO_BIAS + 3] = p.gyro_bias
             mp[:, _MP_HARD_IRON:_MP_HARD_IRON + 3] = p.hard_iron
+            mp[:, _MP_P_SC:_MP_P_SC + 3] = self.chip_offsets_m
             cfg, b, m = self.config, self.config.barometer, self.config.marg
             nf = 0.0 if cfg.noise_free else 1.0
             c = np.zeros(_C_SIZE)
@@ -582,19 +645,28 @@ class TactileSensorBank(LeafSystem):
             c[_C_GYRO_RANGE] = math.radians(m.gyro_range_dps)
             c[_C_MAG_NOISE], c[_C_MAG_RANGE] = nf * m.mag_noise_gauss, m.mag_range_gauss
             c[_C_B_W:_C_B_W + 3] = m.earth_field_W_gauss
+            c[_C_G_W:_C_G_W + 3] = self.gravity_W_m_s2
             if len(self._params_cache) >= 8:  # envs draw a seed per episode: keep a few
                 self._params_cache.pop(next(iter(self._params_cache)))
             self._params_cache[seed] = (mp, c)
         return self._params_cache[seed]
 
     def _initialize(self, context, discrete_state) -> None:  # noqa: ANN001
-        """Remember the current tick (the one before the first block); emit nothing."""
+        """Remember the current tick (the one before the first block); emit nothing.
+
+        The chip readings there take the skin's acceleration as zero (no step before it).
+        """
         n = len(self.module_names)
         tick = self.get_input_port(1).Eval(context).reshape(n, TICK_SIZE)
         internal = context.get_discrete_state(self._internal).value().copy()
         internal[0] = 1.0
-        internal[1: 1 + n * TICK_SIZE] = tick.ravel()
-        internal[1 + n * TICK_SIZE: 1 + n * TICK_SIZE + n] = [
+        record = np.zeros((n, RECORD_SIZE))
+        record[:, :TICK_SIZE] = tick
+        for i in range(n):
+            _chip_imu(tick[i, _V:_V + 6], tick[i], self.tick_s, self.chip_offsets_m[i],
+                      self.gravity_W_m_s2, record[i, _ACC:])
+        internal[1: 1 + n * RECORD_SIZE] = record.ravel()
+        internal[1 + n * RECORD_SIZE: 1 + n * RECORD_SIZE + n] = [
             _normal_load(tick[i]) for i in range(n)]
         discrete_state.get_mutable_vector(self._internal).SetFromVector(internal)
 
@@ -735,9 +807,10 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
                         seed: int = 0) -> TactileSensorBank:
     """Wire the per-tick C++ sensors, the tick buffer and the :class:`TactileSensorBank`.
 
-    Per module: Drake ``Accelerometer`` and ``Gyroscope`` at the chip frame on the skin body,
-    the skin's state and generalized contact force, multiplexed into ``TICK_SIZE`` values;
-    a shift register of C++ systems keeps the last N ticks for the bank's batched update.
+    Per module: the skin's state and generalized contact force, multiplexed into
+    ``TICK_SIZE`` values; a shift register of C++ systems keeps the last N ticks for the
+    bank's batched update, which computes the chip's accelerometer and gyroscope readings
+    from them (the skin must be a free body: its velocities are then ω_WS and v_WS).
     """
     tick_s = plant.time_step()
     if tick_s <= 0:
@@ -748,7 +821,7 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
         raise ValueError("the tactile sensors need a plant whose step is an unrestricted "
                          "update (MultibodyPlantConfig.use_sampled_output_ports=True)")
     gravity = plant.gravity_field().gravity_vector()
-    per_module = []
+    per_module, offsets = [], []
     for mod in modules:
         skin = plant.GetBodyByName(mod.skin_body_name, mod.instance)
         chip = plant.GetFrameByName(mod.chip_frame_name, mod.instance)
@@ -761,28 +834,23 @@ def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
                 f"{mod.skin_body_name!r} without rotation (it is on {chip.body().name()!r}, "
                 f"rpy {RollPitchYaw(X_BS.rotation()).vector().round(6).tolist()})"
             )
-        acc = builder.AddNamedSystem(f"{mod.name}.accelerometer",
-                                     Accelerometer(skin, X_BS, gravity))
-        gyro = builder.AddNamedSystem(f"{mod.name}.gyroscope", Gyroscope(skin, X_BS))
-        for s in (acc, gyro):
-            builder.Connect(plant.get_body_poses_output_port(), s.get_body_poses_input_port())
-            builder.Connect(plant.get_body_spatial_velocities_output_port(),
-                            s.get_body_velocities_input_port())
-        builder.Connect(plant.get_body_spatial_accelerations_output_port(),
-                        acc.get_body_accelerations_input_port())
+        if not skin.is_floating_base_body() or plant.num_positions(mod.instance) != 7:
+            raise ValueError(f"module {mod.name!r}: body {mod.skin_body_name!r} must be the "
+                             f"model instance's only free body (its state is the tick's)")
+        offsets.append(X_BS.translation().tolist())
         per_module.append((plant.get_state_output_port(mod.instance),
-                           plant.get_generalized_contact_forces_output_port(mod.instance),
-                           acc.get_measurement_output_port(), gyro.get_measurement_output_port()))
+                           plant.get_generalized_contact_forces_output_port(mod.instance)))
     bank = builder.AddNamedSystem(
-        "tactile_sensors", TactileSensorBank(module_names=[m.name for m in modules],
-                                             config=config, tick_s=tick_s, seed=seed))
+        "tactile_sensors", TactileSensorBank(
+            module_names=[m.name for m in modules], config=config, tick_s=tick_s, seed=seed,
+            chip_offsets_m=offsets, gravity_W_m_s2=tuple(gravity)))
     width = len(modules) * TICK_SIZE
     # One multiplexer for every module's tick (a second level of per-module ones cost 2-4
-    # more vector copies per tick). Per module: skin state 13, contact force 6, acc 3, gyro 3.
-    tick = builder.AddNamedSystem("tactile.tick", Multiplexer([13, 6, 3, 3] * len(modules)))
+    # more vector copies per tick). Per module: skin state 13, contact force 6.
+    tick = builder.AddNamedSystem("tactile.tick", Multiplexer([13, 6] * len(modules)))
     for i, ports in enumerate(per_module):
         for j, port in enumerate(ports):
-            builder.Connect(port, tick.get_input_port(4 * i + j))
+            builder.Connect(port, tick.get_input_port(2 * i + j))
     window = _tick_window(builder, tick.get_output_port(), bank.ticks_per_update, tick_s, width)
     builder.Connect(window, bank.get_input_port(0))
     builder.Connect(tick.get_output_port(), bank.get_input_port(1))
