@@ -53,7 +53,7 @@ _Q, _V, _F = 0, 7, 13
 #: Per-module record of the last tick of a block: the tick, then the chip's accelerometer [3]
 #: and gyroscope [3] readings there, in the chip frame.
 RECORD_SIZE = TICK_SIZE + 6
-_ACC, _GYRO = TICK_SIZE, TICK_SIZE + 3
+_ACC = TICK_SIZE
 
 GRAVITY_M_S2 = 9.80665
 MAX_SEED = 2**53 - 1
@@ -368,9 +368,10 @@ def process_ticks(ticks: np.ndarray, internal: np.ndarray, t_end: float, h: floa
 
     ``ticks`` (N, n_modules, TICK_SIZE) holds the ticks at t_end − (N−1−i)·h. ``internal``
     (updated in place) holds the tick before them with its chip readings (``RECORD_SIZE``),
-    the low-passed normal load and each module's latest samples. Samples whose timestamps fall in (t_end − N·h, t_end] are
-    written into the flat blocks (layout: :class:`BlockLayout`), values interpolated
-    linearly between ticks. ``mp`` holds per-module constants, ``c`` the scalar ones.
+    the low-passed normal load and each module's latest samples. Samples whose timestamps
+    fall in (t_end − N·h, t_end] are written into the flat blocks (layout:
+    :class:`BlockLayout`), values interpolated linearly between ticks. ``mp`` holds
+    per-module constants, ``c`` the scalar ones.
     """
     n_ticks, n_modules = ticks.shape[0], ticks.shape[1]
     _, o_prev, o_lp, o_lb, o_lm = _internal_layout(n_modules)
@@ -805,7 +806,7 @@ class TactileModuleHandles:
 def add_tactile_sensors(builder: DiagramBuilder, plant: MultibodyPlant,
                         modules: list[TactileModuleHandles], config: TactileConfig,
                         seed: int = 0) -> TactileSensorBank:
-    """Wire the per-tick C++ sensors, the tick buffer and the :class:`TactileSensorBank`.
+    """Wire the tick multiplexer, the tick buffer and the :class:`TactileSensorBank`.
 
     Per module: the skin's state and generalized contact force, multiplexed into
     ``TICK_SIZE`` values; a shift register of C++ systems keeps the last N ticks for the
