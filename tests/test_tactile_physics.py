@@ -579,7 +579,8 @@ def test_a_run_started_between_sensor_blocks_is_refused_clearly():
                 sim.AdvanceTo(0.3)
 
 
-@pytest.mark.parametrize("name, duration_s", [("arm_cuboid", 1.5), ("gripper_cylinder", 0.3)])
+@pytest.mark.parametrize("name, duration_s", [("arm_cuboid", 1.5), ("gripper_cylinder", 0.3),
+                                             ("module_press", 0.3)])
 def test_chip_readings_equal_drakes_accelerometer_and_gyroscope(name, duration_s):
     # The bank computes each chip's accelerometer and gyroscope from the buffered skin states;
     # Drake's own systems, fed the plant's ports after the same step, must read the same.
