@@ -302,6 +302,16 @@ def _normal_load(tick: np.ndarray) -> float:
 
 
 @numba.njit(cache=True)
+def _rotation(w: float, x: float, y: float, z: float) -> tuple:
+    """Rows of R_WS for the quaternion (w, x, y, z), normalised first."""
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
+@numba.njit(cache=True)
 def _chip_imu(v_prev: np.ndarray, tick: np.ndarray, h: float, p_SC: np.ndarray,
               g_W: np.ndarray, out: np.ndarray) -> None:
     """Accelerometer [m/s²] and gyroscope [rad/s] of chip point C on the skin S, in S's axes.
@@ -311,12 +321,7 @@ def _chip_imu(v_prev: np.ndarray, tick: np.ndarray, h: float, p_SC: np.ndarray,
     world, so its spatial acceleration is v̇, which a discrete plant defines as
     (v_{n+1} − v_n) / h: ``v_prev`` holds v_n (6), ``tick`` the state after the step.
     """
-    w, x, y, z = tick[0], tick[1], tick[2], tick[3]
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    R = ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-         (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-         (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+    R = _rotation(tick[0], tick[1], tick[2], tick[3])
     r0 = R[0][0] * p_SC[0] + R[0][1] * p_SC[1] + R[0][2] * p_SC[2]
     r1 = R[1][0] * p_SC[0] + R[1][1] * p_SC[1] + R[1][2] * p_SC[2]
     r2 = R[2][0] * p_SC[0] + R[2][1] * p_SC[1] + R[2][2] * p_SC[2]
@@ -445,19 +450,12 @@ def process_ticks(ticks: np.ndarray, internal: np.ndarray, t_end: float, h: floa
                            + mp[m, _MP_GYRO_BIAS + q])
                     marg_block[row + 4 + q] = _clip(
                         gyr + c[_C_GYRO_NOISE] * _normal(seed, 2, m, 3 + q, k), c[_C_GYRO_RANGE])
-                w = a[0] * (1.0 - f) + b[0] * f
-                x = a[1] * (1.0 - f) + b[1] * f
-                y = a[2] * (1.0 - f) + b[2] * f
-                z = a[3] * (1.0 - f) + b[3] * f
-                n = math.sqrt(w * w + x * x + y * y + z * z)
-                w, x, y, z = w / n, x / n, y / n, z / n
+                R = _rotation(a[0] * (1.0 - f) + b[0] * f, a[1] * (1.0 - f) + b[1] * f,
+                              a[2] * (1.0 - f) + b[2] * f, a[3] * (1.0 - f) + b[3] * f)
                 # B_C = R_WCᵀ B_W (chip axes = skin axes): the columns of R_WC dotted with B_W.
                 bw0, bw1, bw2 = c[_C_B_W], c[_C_B_W + 1], c[_C_B_W + 2]
-                col = ((1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)),
-                       (2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)),
-                       (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)))
                 for q in range(3):
-                    bc = col[q][0] * bw0 + col[q][1] * bw1 + col[q][2] * bw2
+                    bc = R[0][q] * bw0 + R[1][q] * bw1 + R[2][q] * bw2
                     marg_block[row + 7 + q] = _clip(
                         bc + mp[m, _MP_HARD_IRON + q]
                         + c[_C_MAG_NOISE] * _normal(seed, 2, m, 6 + q, k), c[_C_MAG_RANGE])
